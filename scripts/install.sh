@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Installs Curiosity into ./.venv with everything it needs, on a fresh Debian/Ubuntu machine.
+#   scripts/install.sh           the project and its runtime dependencies
+#   scripts/install.sh --test    plus the test tools and the system packages the tests use
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extras=""
+if [[ "${1:-}" == "--test" ]]; then
+  extras="[test]"
+  # The integration tests start a real MQTT broker.
+  if ! command -v mosquitto >/dev/null 2>&1; then
+    if [[ $(id -u) -eq 0 ]]; then
+      apt-get update -q && apt-get install -y -q --no-install-recommends mosquitto
+    else
+      sudo apt-get update -q && sudo apt-get install -y -q --no-install-recommends mosquitto
+    fi
+  fi
+fi
+python3 -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q -e ".${extras}"
+.venv/bin/rerun analytics disable >/dev/null 2>&1 || true
+echo "installed into $(pwd)/.venv"

@@ -1,0 +1,190 @@
+"""CPU rendering of scenes with pybullet's TinyRenderer (no display, no GPU, deterministic).
+
+One :class:`Renderer` owns a pybullet client in DIRECT mode and holds one scene at a time, built
+once and then rendered from as many camera poses as needed. The segmentation mask gives each
+pixel's object, from which the subject's visible box follows; a second renderer holding the
+subject alone gives the unoccluded pixel count, hence the visible fraction.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import os
+
+import numpy as np
+
+from sitl.world import Part, Scene, SceneObject
+
+
+@contextlib.contextmanager
+def _quiet_c_output():
+    """pybullet's C code prints a banner straight to fds 1 and 2, which would pollute output."""
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+            os.dup2(null.fileno(), 2)
+            yield
+            ctypes.CDLL(None).fflush(None)  # C stdio buffers flush to /dev/null, not later
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in saved:
+            os.close(fd)
+
+
+with _quiet_c_output():
+    import pybullet as pb
+
+
+log = logging.getLogger(__name__)
+
+GROUND_HALF_EXTENT_M = 400.0
+"""Large enough that no view at 30 degrees elevation sees past the ground's edge."""
+NEAR_M, FAR_M = 1.0, 600.0
+
+
+def _quat(euler: tuple[float, float, float]) -> tuple[float, float, float, float]:
+    return tuple(pb.getQuaternionFromEuler(euler))  # type: ignore[return-value]
+
+
+class Renderer:
+    """A pybullet client that renders one scene at a time."""
+
+    def __init__(self) -> None:
+        with _quiet_c_output():
+            self._client = pb.connect(pb.DIRECT)
+        self._uids: dict[int, int] = {}
+        self.light_direction: tuple[float, float, float] = (0.3, 0.3, 1.0)
+
+    def close(self) -> None:
+        if self._client >= 0:
+            pb.disconnect(physicsClientId=self._client)
+            self._client = -1
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _visual(self, part: Part) -> int:
+        """A visual shape placed by its own frame, so base and links are built alike."""
+        kwargs = {
+            "rgbaColor": [*part.colour, 1.0],
+            "visualFramePosition": part.offset,
+            "visualFrameOrientation": _quat(part.euler),
+            "physicsClientId": self._client,
+        }
+        if part.shape == "box":
+            return pb.createVisualShape(pb.GEOM_BOX, halfExtents=part.size, **kwargs)
+        if part.shape == "sphere":
+            return pb.createVisualShape(pb.GEOM_SPHERE, radius=part.size[0], **kwargs)
+        if part.shape in ("cylinder", "capsule"):
+            geom = pb.GEOM_CYLINDER if part.shape == "cylinder" else pb.GEOM_CAPSULE
+            return pb.createVisualShape(geom, radius=part.size[0], length=part.size[1], **kwargs)
+        raise ValueError(f"unknown part shape {part.shape!r}")
+
+    def _add(self, obj: SceneObject) -> int:
+        """One multibody per object, so that the segmentation mask names objects, not parts."""
+        n = len(obj.parts) - 1
+        return pb.createMultiBody(
+            baseMass=0.0,
+            baseVisualShapeIndex=self._visual(obj.parts[0]),
+            basePosition=(obj.x, obj.y, 0.0),
+            baseOrientation=_quat((0.0, 0.0, obj.yaw)),
+            linkMasses=[0.0] * n,
+            linkCollisionShapeIndices=[-1] * n,
+            linkVisualShapeIndices=[self._visual(p) for p in obj.parts[1:]],
+            linkPositions=[(0, 0, 0)] * n,
+            linkOrientations=[(0, 0, 0, 1)] * n,
+            linkInertialFramePositions=[(0, 0, 0)] * n,
+            linkInertialFrameOrientations=[(0, 0, 0, 1)] * n,
+            linkParentIndices=[0] * n,
+            linkJointTypes=[pb.JOINT_FIXED] * n,
+            linkJointAxis=[(0, 0, 1)] * n,
+            physicsClientId=self._client,
+        )
+
+    def load(self, scene: Scene, *, subject_only: bool = False) -> dict[int, int]:
+        """Build ``scene`` (replacing any earlier one); returns body uid -> index in objects."""
+        cid = self._client
+        pb.resetSimulation(physicsClientId=cid)
+        self._uids = {}
+        if not subject_only:
+            ground = pb.createVisualShape(
+                pb.GEOM_BOX,
+                halfExtents=(GROUND_HALF_EXTENT_M, GROUND_HALF_EXTENT_M, 0.05),
+                rgbaColor=[*scene.ground_colour, 1.0],
+                physicsClientId=cid,
+            )
+            pb.createMultiBody(
+                baseMass=0.0,
+                baseVisualShapeIndex=ground,
+                basePosition=(0, 0, -0.05),
+                physicsClientId=cid,
+            )
+        objects = scene.objects[:1] if subject_only else scene.objects
+        for index, obj in enumerate(objects):
+            self._uids[self._add(obj)] = index
+        self.light_direction = scene.light_direction
+        return dict(self._uids)
+
+    def render(
+        self,
+        eye: np.ndarray,
+        target: np.ndarray,
+        fov_deg: float,
+        size: int,
+        *,
+        rgb: bool = True,
+    ) -> tuple[np.ndarray | None, np.ndarray]:
+        """RGB (size, size, 3) uint8 (or None if not wanted) and the object-index mask.
+
+        The mask holds, per pixel, the index of the object in ``scene.objects`` or -1 for the
+        ground and background.
+        """
+        cid = self._client
+        view = pb.computeViewMatrix(
+            cameraEyePosition=[float(v) for v in eye],
+            cameraTargetPosition=[float(v) for v in target],
+            cameraUpVector=(0, 0, 1),
+            physicsClientId=cid,
+        )
+        proj = pb.computeProjectionMatrixFOV(
+            fov=fov_deg, aspect=1.0, nearVal=NEAR_M, farVal=FAR_M, physicsClientId=cid
+        )
+        _, _, pixels, _, seg = pb.getCameraImage(
+            size,
+            size,
+            viewMatrix=view,
+            projectionMatrix=proj,
+            renderer=pb.ER_TINY_RENDERER,
+            shadow=0,
+            lightDirection=self.light_direction,
+            lightAmbientCoeff=0.55,
+            lightDiffuseCoeff=0.5,
+            lightSpecularCoeff=0.05,
+            physicsClientId=cid,
+        )
+        seg = np.asarray(seg, dtype=np.int32).reshape(size, size)
+        lut = np.full(max(self._uids, default=0) + 2, -1, dtype=np.int32)
+        for uid, index in self._uids.items():
+            lut[uid] = index
+        mask = np.where(seg >= 0, lut[np.clip(seg, -1, len(lut) - 2)], -1)
+        image = None
+        if rgb:
+            image = np.asarray(pixels, dtype=np.uint8).reshape(size, size, 4)[:, :, :3].copy()
+        return image, mask
+
+
+def mask_boxes(mask: np.ndarray, n_objects: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per object index: visible box (n, 4) x0 y0 x1 y1 (NaN where unseen) and pixel count."""
+    boxes = np.full((n_objects, 4), np.nan)
+    counts = np.bincount(mask[mask >= 0].ravel(), minlength=n_objects)[:n_objects]
+    for k in np.flatnonzero(counts):
+        ys, xs = np.nonzero(mask == k)
+        boxes[k] = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+    return boxes, counts

@@ -1,0 +1,94 @@
+"""From a seed to an exploration space: draw a scene, render its 30 orbit views, box the subject.
+
+The subject's ground-truth box is the bounding box of its visible pixels in the segmentation
+mask. Its visible fraction is those pixels over the pixels it covers when rendered alone; below
+``SceneConfig.hidden_threshold`` the view has no ground-truth box, as an operator would answer
+"not visible". The boxes of every other object are kept too: pretraining the trainee's generic
+objectness detector needs them.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.space import ExplorationSpace
+from sitl.render import Renderer, mask_boxes
+from sitl.world import Scene, SceneConfig, generate_scene
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RenderedOrbit:
+    """Everything the simulator knows about one orbit: the space plus all objects' boxes."""
+
+    space: ExplorationSpace
+    scene: Scene
+    object_boxes: np.ndarray
+    """(n_views, n_objects, 4) visible box of every object per view (index 0 is the subject)."""
+
+
+@functools.cache
+def _renderers() -> tuple[Renderer, Renderer]:
+    """One full-scene and one subject-only renderer per process, reused across scenes."""
+    return Renderer(), Renderer()
+
+
+def camera_pose(scene: Scene, config: SceneConfig, view: int) -> tuple[np.ndarray, np.ndarray]:
+    """Eye and target of view ``view``: the orbit is centred on the (perturbed) aim point."""
+    centre = np.asarray(scene.centre, dtype=np.float64)
+    return config.orbit.camera_position(view, centre), centre
+
+
+def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
+    """Render all views of the scene drawn from ``seed``."""
+    scene = generate_scene(config, seed)
+    full, alone = _renderers()
+    full.load(scene)
+    alone.load(scene, subject_only=True)
+    n, size = config.orbit.n_views, config.image_size
+    views = np.empty((n, size, size, 3), dtype=np.uint8)
+    object_boxes = np.empty((n, len(scene.objects), 4))
+    fractions = np.empty(n)
+    subject_boxes = np.full((n, 4), np.nan)
+    for v in range(n):
+        eye, target = camera_pose(scene, config, v)
+        image, mask = full.render(eye, target, config.orbit.fov_deg, size)
+        assert image is not None
+        _, solo_mask = alone.render(eye, target, config.orbit.fov_deg, size, rgb=False)
+        views[v] = image
+        object_boxes[v], counts = mask_boxes(mask, len(scene.objects))
+        unoccluded = int((solo_mask == 0).sum())
+        fractions[v] = counts[0] / unoccluded if unoccluded else 0.0
+        box = object_boxes[v, 0]
+        big_enough = not np.isnan(box[0]) and min(box[2] - box[0], box[3] - box[1]) >= (
+            config.min_box_px
+        )
+        if fractions[v] >= config.hidden_threshold and big_enough:
+            subject_boxes[v] = box
+    space = ExplorationSpace(
+        views=views,
+        boxes=subject_boxes,
+        azimuths_deg=config.orbit.azimuths_deg(),
+        visible_fraction=np.clip(fractions, 0.0, 1.0),
+        metadata={
+            **scene.metadata(),
+            "image_size": size,
+            "orbit": {
+                "n_views": n,
+                "elevation_deg": config.orbit.elevation_deg,
+                "distance_m": config.orbit.distance_m,
+                "fov_deg": config.orbit.fov_deg,
+            },
+        },
+    )
+    return RenderedOrbit(space, scene, object_boxes)
+
+
+def render_space(config: SceneConfig, seed: int) -> ExplorationSpace:
+    """The exploration space of the scene drawn from ``seed``."""
+    return render_orbit(config, seed).space
