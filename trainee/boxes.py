@@ -41,9 +41,7 @@ def validate_box(
         raise BoxError(f"box has non-positive size: {values}")
     if x0 < -tolerance or y0 < -tolerance or x1 > width + tolerance or y1 > height + tolerance:
         raise BoxError(f"box {values} lies outside the {width}x{height} image")
-    clipped = np.array(
-        [max(x0, 0.0), max(y0, 0.0), min(x1, float(width)), min(y1, float(height))]
-    )
+    clipped = np.array([max(x0, 0.0), max(y0, 0.0), min(x1, float(width)), min(y1, float(height))])
     if clipped[2] - clipped[0] < 1.0 or clipped[3] - clipped[1] < 1.0:
         raise BoxError(f"box {values} is smaller than one pixel inside the image")
     return clipped

@@ -46,8 +46,12 @@ class Detections:
 class Detector(Protocol):
     """An online single-class detector (the paper's trainee model)."""
 
-    def reset(self) -> None:
-        """Restore the base weights (the episode's P_0 model) and forget earlier events."""
+    def reset(self, seed: int | None = None) -> None:
+        """Restore the base weights (the episode's P_0 model) and forget earlier events.
+
+        ``seed`` seeds the detector's own randomness (augmentation, replay sampling), so an
+        episode's training is repeatable.
+        """
         ...
 
     def prepare(self, views: np.ndarray) -> None:
@@ -62,6 +66,8 @@ class Detector(Protocol):
         """
         ...
 
-    def detect(self, views: Sequence[View] | np.ndarray, threshold: float = 0.0) -> list[Detections]:
+    def detect(
+        self, views: Sequence[View] | np.ndarray, threshold: float = 0.0
+    ) -> list[Detections]:
         """Detections with score >= ``threshold`` for each view."""
         ...

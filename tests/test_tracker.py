@@ -1,0 +1,222 @@
+"""Tests of the KCF box tracker on synthetic 128 px scenes."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from trainee.boxes import BoxError, iou
+from trainee.tracker import Tracker, TrackerConfig
+
+SIZE = 128
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _single_thread() -> None:
+    cv2.setNumThreads(1)
+
+
+def background(seed: int = 0) -> np.ndarray:
+    """Blurred colour noise: texture for the correlation filter to reject."""
+    rng = np.random.default_rng(seed)
+    coarse = cv2.resize(rng.integers(0, 256, (16, 16, 3), dtype=np.uint8), (SIZE, SIZE))
+    fine = cv2.GaussianBlur(rng.integers(60, 200, (SIZE, SIZE, 3), dtype=np.uint8), (5, 5), 0)
+    return (coarse // 2 + fine // 2).astype(np.uint8)
+
+
+def subject(side: int) -> np.ndarray:
+    """A red square with a yellow disc and a blue corner (RGB)."""
+    patch = np.empty((side, side, 3), np.uint8)
+    patch[:] = (220, 40, 40)
+    cv2.circle(patch, (side // 2, side // 2), max(1, side // 4), (240, 230, 30), -1)
+    patch[: side // 4, : side // 3] = (30, 60, 220)
+    return patch
+
+
+def scene(x: int, y: int, side: int, *, show: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The view with the subject's top-left corner at (x, y), cut by the image edge, and its
+    true box clipped to the image."""
+    view = background()
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + side, SIZE), min(y + side, SIZE)
+    if show and x1 > x0 and y1 > y0:
+        view[y0:y1, x0:x1] = subject(side)[y0 - y : y1 - y, x0 - x : x1 - x]
+    return view, np.array([x0, y0, x1, y1], dtype=float)
+
+
+def occlude(view: np.ndarray, box: np.ndarray, margin: int = 15) -> np.ndarray:
+    """Cover ``box`` and a margin with a grey checkerboard, unlike subject and background."""
+    out = view.copy()
+    x0, y0 = (max(0, int(v) - margin) for v in box[:2])
+    x1, y1 = (min(SIZE, int(v) + margin) for v in box[2:])
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    out[y0:y1, x0:x1] = (((xx // 4 + yy // 4) % 2) * 160 + 40)[..., None].astype(np.uint8)
+    return out
+
+
+def start(side: int, x: int = 30, y: int = 30, **config: float) -> Tracker:
+    tracker = Tracker(TrackerConfig(**config))
+    view, box = scene(x, y, side)
+    tracker.init(view, box)
+    assert tracker.active
+    np.testing.assert_allclose(tracker.box, box)
+    return tracker
+
+
+@pytest.mark.parametrize("side", [8, 15, 24, 35, 50])
+def test_tracks_a_moving_subject(side: int) -> None:
+    tracker = start(side)
+    ious = []
+    for k in range(1, 11):
+        view, truth = scene(30 + 3 * k, 30 + 2 * k, side)
+        box = tracker.update(view)
+        assert box is not None, f"lost at frame {k}: {tracker.failure}"
+        ious.append(iou(box, truth))
+    assert min(ious) > 0.5, ious
+    assert np.mean(ious) > 0.8, ious
+    assert tracker.active
+
+
+def test_keeps_the_operator_box_size_and_sub_pixel_position() -> None:
+    tracker = Tracker()
+    view, _ = scene(40, 40, 20)
+    tracker.init(view, [40.3, 39.8, 60.6, 60.1])
+    box = tracker.update(scene(42, 41, 20)[0])
+    assert box is not None
+    np.testing.assert_allclose(box[2:] - box[:2], [20.3, 20.3])
+
+
+def test_reports_occlusion_and_stays_failed() -> None:
+    tracker = start(24)
+    for k in range(1, 4):
+        assert tracker.update(scene(30 + 2 * k, 30 + k, 24)[0]) is not None
+    view, truth = scene(38, 34, 24)
+    assert tracker.update(occlude(view, truth)) is None
+    assert not tracker.active
+    assert tracker.box is None
+    assert tracker.failure and "detect_thresh" in tracker.failure
+    # The subject reappears, but a lost track is not re-acquired without a new init.
+    assert tracker.update(scene(40, 35, 24)[0]) is None
+    assert tracker.update(scene(40, 35, 24)[0]) is None
+    view, truth = scene(40, 35, 24)
+    tracker.init(view, truth)
+    assert tracker.update(scene(42, 36, 24)[0]) is not None
+
+
+@pytest.mark.parametrize("side", [15, 40])
+def test_reports_a_subject_that_disappears(side: int) -> None:
+    tracker = start(side)
+    assert tracker.update(scene(32, 31, side)[0]) is not None
+    assert tracker.update(scene(32, 31, side, show=False)[0]) is None
+    assert not tracker.active
+
+
+@pytest.mark.parametrize("detect_thresh", [0.2, 0.0])
+def test_fails_before_the_box_leaves_the_image(detect_thresh: float) -> None:
+    # At 0.2 KCF's response gives out first; at 0.0 only the visible-fraction guard stops it.
+    side = 20
+    tracker = start(side, x=90, y=50, detect_thresh=detect_thresh)
+    for x in range(94, 140, 4):
+        view, truth = scene(x, 50, side)
+        box = tracker.update(view)
+        if box is None:
+            break
+        assert 0.0 <= box[0] < box[2] <= SIZE and 0.0 <= box[1] < box[3] <= SIZE
+        assert iou(box, truth) > 0.5
+    else:
+        pytest.fail("kept tracking a subject that left the image")
+    assert x + side / 2 <= SIZE + 4  # stopped about when half the subject was out
+    if detect_thresh == 0.0:
+        assert tracker.failure and "inside the image" in tracker.failure
+
+
+def test_follows_a_subject_that_changes_appearance() -> None:
+    # The orbiting drone sees the subject turn and its lighting change: the default t_tr must
+    # not mistake that for occlusion.
+    side = 24
+    tracker = start(side)
+    for k in range(1, 16):
+        view, truth = scene(30 + 2 * k, 30 + k, side)
+        patch = subject(side)
+        turn = cv2.getRotationMatrix2D((side / 2, side / 2), 12 * k, 1 - 0.02 * k)
+        patch = cv2.warpAffine(patch, turn, (side, side), borderValue=(220, 40, 40))
+        patch = (patch * (1 - 0.03 * k)).astype(np.uint8)
+        x0, y0 = int(truth[0]), int(truth[1])
+        view[y0 : y0 + side, x0 : x0 + side] = patch
+        box = tracker.update(view)
+        assert box is not None, f"lost at frame {k}: {tracker.failure}"
+        assert iou(box, truth) > 0.5
+
+
+def test_a_jump_guard_stops_a_relock() -> None:
+    # With a tiny max_jump, an ordinary move of 3 px counts as a jump.
+    tracker = start(24, max_jump=0.01)
+    assert tracker.update(scene(33, 30, 24)[0]) is None
+    assert tracker.failure and "jumped" in tracker.failure
+
+
+@pytest.mark.parametrize(
+    "box",
+    [
+        [math.nan, 10, 30, 30],
+        [10, 10, math.inf, 30],
+        [30, 10, 10, 30],  # negative width
+        [10, 30, 30, 30],  # zero height
+        [140, 10, 160, 30],  # right of the image
+        [-50, -50, -20, -20],  # above and left of it
+        [10, 10, 30],
+    ],
+)
+def test_rejects_malformed_boxes(box: list[float]) -> None:
+    tracker = start(24)
+    with pytest.raises(BoxError):
+        tracker.init(scene(30, 30, 24)[0], box)
+    assert tracker.active  # a rejected label leaves the earlier track alone
+
+
+def test_update_without_a_track_returns_none() -> None:
+    tracker = Tracker()
+    assert not tracker.active
+    assert tracker.box is None
+    assert tracker.update(scene(30, 30, 24)[0]) is None
+    tracker = start(24)
+    tracker.reset()
+    assert not tracker.active
+    assert tracker.update(scene(30, 30, 24)[0]) is None
+
+
+def test_a_box_too_small_to_track_leaves_the_tracker_inactive() -> None:
+    tracker = Tracker()
+    tracker.init(scene(30, 30, 24)[0], [30, 30, 33, 60])
+    assert not tracker.active
+    assert tracker.failure and "min_box_size" in tracker.failure
+    assert tracker.update(scene(30, 30, 24)[0]) is None
+
+
+def test_rejects_bad_views() -> None:
+    tracker = start(24)
+    with pytest.raises(ValueError, match="uint8"):
+        tracker.update(scene(30, 30, 24)[0].astype(np.float32))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        tracker.update(np.zeros((SIZE, SIZE), np.uint8))
+    with pytest.raises(ValueError, match="track began"):
+        tracker.update(np.zeros((64, 64, 3), np.uint8))
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        {"detect_thresh": 1.5},
+        {"interp_factor": 0.0},
+        {"min_box_size": 0.5},
+        {"min_box_size": 20.0, "min_template_size": 10.0},
+        {"max_upscale": 0},
+        {"max_jump": 0.0},
+        {"min_visible_fraction": 0.0},
+    ],
+)
+def test_config_validation(config: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        TrackerConfig(**config)

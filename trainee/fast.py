@@ -1,0 +1,276 @@
+"""The trainee's detectors built on the small CenterNet: ``fast`` (cached features) and ``naive``.
+
+``fast`` is what makes agent training affordable. Its backbone is frozen at the pretrained
+weights, so the features of an episode's 30 views, and of a fixed set of augmented copies of each,
+are computed once in :meth:`CenterNetDetector.prepare`. A training round is then a few gradient
+steps of the light head on cached features, and AP over the whole exploration space is one head
+pass over 30 cached feature maps.
+
+``naive`` is the same network trained end to end on full images, with fresh augmentations each
+round and no cache: the reference that the speed-up is measured against, and the choice when the
+backbone itself should adapt.
+
+Replay: each round also revisits one copy of each of up to ``replay_per_round`` earlier events
+(view and label) drawn from the last ``replay_size``. Online rounds on one view at a time
+otherwise pull the head towards whatever it saw last: a single "no subject" round on an
+obstructed view would erase the subject everywhere. ClickBAIT trains only on the current view;
+replay is our addition, and ``replay_per_round = 0`` restores the original behaviour.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from trainee.augment import (
+    IDENTITY,
+    AugmentConfig,
+    apply_affine,
+    augment_batch,
+    colour_jitter,
+    random_affine,
+    transform_box,
+)
+from trainee.boxes import validate_box
+from trainee.centernet import (
+    STRIDE,
+    Backbone,
+    Head,
+    box_loss,
+    channels_last,
+    decode,
+    focal_loss,
+    make_targets,
+    to_tensor,
+)
+from trainee.detector import Detections, View
+from trainee.weights import load_centernet
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CenterNetConfig:
+    """Online training of the small CenterNet."""
+
+    mode: str = "cached"
+    """"cached" (the fast detector: frozen backbone, per-episode feature cache) or "full"
+    (the naive reference: the whole network trained on images, nothing cached)."""
+    weights: str = "builtin"
+    """"builtin" (the pretrained weights shipped with the package), "random", or a file path."""
+    copies: int = 4
+    """Images per training event: the view itself plus ``copies - 1`` augmented copies."""
+    steps_per_round: int = 2
+    """Gradient steps per training round."""
+    lr: float = 2e-3
+    """Adam learning rate of online training."""
+    replay_size: int = 16
+    """Earlier events remembered for replay."""
+    replay_per_round: int = 2
+    """Earlier events revisited in each round (0: train on the current view only)."""
+    top_k: int = 10
+    """Most detections kept per image."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """How augmented copies are drawn."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("cached", "full"):
+            raise ValueError(f"mode must be 'cached' or 'full', got {self.mode!r}")
+        if self.copies < 1 or self.steps_per_round < 1 or self.top_k < 1:
+            raise ValueError("copies, steps_per_round and top_k must be >= 1")
+        if not self.lr > 0.0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.replay_size < 0 or self.replay_per_round < 0:
+            raise ValueError("replay_size and replay_per_round must be >= 0")
+
+
+@dataclass
+class _Event:
+    """A remembered training event: its network inputs and its labels, copy by copy."""
+
+    inputs: torch.Tensor
+    """Cached features (copies, h, w, C) in cached mode, images (copies, 3, H, W) in full mode."""
+    boxes: list[np.ndarray]
+    """Per copy a (0 or 1, 4) array: the label as it lands on that copy."""
+
+
+class CenterNetDetector:
+    """The small CenterNet as an online detector; see the module docstring for the two modes."""
+
+    def __init__(self, config: CenterNetConfig | None = None) -> None:
+        self.config = config or CenterNetConfig()
+        self.backbone, self.head = Backbone(), Head()
+        if self.config.weights != "random":
+            path = None if self.config.weights == "builtin" else Path(self.config.weights)
+            load_centernet(self.backbone, self.head, path)
+        self._base = (
+            copy.deepcopy(self.backbone.state_dict()),
+            copy.deepcopy(self.head.state_dict()),
+        )
+        self._views: np.ndarray | None = None
+        self._features: torch.Tensor | None = None  # (N, h, w, C): the views as they are
+        self._copies: dict[int, tuple[torch.Tensor, np.ndarray]] = {}  # view -> features, affines
+        self.reset()
+
+    @property
+    def cached(self) -> bool:
+        return self.config.mode == "cached"
+
+    def parameters(self) -> list[torch.nn.Parameter]:
+        params = list(self.head.parameters())
+        return params if self.cached else [*self.backbone.parameters(), *params]
+
+    def reset(self, seed: int | None = None) -> None:
+        self.backbone.load_state_dict(self._base[0])
+        self.head.load_state_dict(self._base[1])
+        self.backbone.train(False)
+        for p in self.backbone.parameters():
+            p.requires_grad_(not self.cached)
+        # foreach: one fused update for all head tensors instead of a Python loop over them.
+        self._optimizer = torch.optim.Adam(self.parameters(), lr=self.config.lr, foreach=True)
+        self._replay: deque[_Event] = deque(maxlen=max(self.config.replay_size, 1))
+        self._seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
+        self._rng = np.random.default_rng(self._seed)
+        self._copies = {}
+
+    def prepare(self, views: np.ndarray) -> None:
+        if views.ndim != 4 or views.shape[-1] != 3 or views.dtype != np.uint8:
+            raise ValueError(f"views must be (N, H, W, 3) uint8, got {views.shape} {views.dtype}")
+        self._views = views
+        self._copies = {}
+        if self.cached:
+            with torch.no_grad():
+                self._features = channels_last(self.backbone(to_tensor(views)))
+
+    def _augmented_copies(self, view: int) -> tuple[torch.Tensor, np.ndarray]:
+        """Features and affine matrices of a prepared view's copies, computed on first use.
+
+        Each view's copies come from their own generator, seeded by the episode seed and the
+        view index, so they do not depend on the order in which views are first trained on.
+        """
+        if view not in self._copies:
+            image, k, aug = self._prepared(view), self.config.copies, self.config.augment
+            rng = np.random.default_rng((self._seed, view))
+            matrices = np.empty((k, 2, 3))
+            images = np.empty((k - 1, *image.shape), dtype=np.uint8)
+            matrices[0] = IDENTITY
+            for c in range(1, k):
+                matrices[c] = random_affine(rng, aug, image.shape[:2])
+                images[c - 1] = colour_jitter(apply_affine(image, matrices[c]), rng, aug)
+            assert self._features is not None
+            with torch.no_grad():
+                extra = channels_last(self.backbone(to_tensor(images))) if k > 1 else None
+            feats = self._features[view : view + 1]
+            self._copies[view] = (feats if extra is None else torch.cat([feats, extra]), matrices)
+        return self._copies[view]
+
+    def _event(self, view: View, box: np.ndarray | None) -> _Event:
+        """The inputs and per-copy labels of a training event on ``view`` labelled ``box``."""
+        k, aug = self.config.copies, self.config.augment
+        if isinstance(view, int | np.integer):
+            image = self._prepared(int(view))
+            if self.cached:
+                feats, matrices = self._augmented_copies(int(view))
+                moved = [
+                    transform_box(box, m, image.shape[:2], aug.min_box_fraction) for m in matrices
+                ]
+                return _Event(feats, [_as_rows(b) for b in moved])
+        else:
+            image = _check_view(view)
+        images, moved = augment_batch(image, box, k, self._rng, aug)
+        inputs = to_tensor(images)
+        if self.cached:
+            with torch.no_grad():
+                inputs = channels_last(self.backbone(inputs))
+        return _Event(inputs, [_as_rows(b) for b in moved])
+
+    def training_round(self, view: View, box: np.ndarray | None) -> float:
+        image = self._prepared(int(view)) if isinstance(view, int | np.integer) else view
+        if box is not None:
+            box = validate_box(box, image.shape[1], image.shape[0])
+        event = self._event(view, box)
+        events = [event]
+        if self.config.replay_per_round and self._replay:
+            # One copy of each replayed event: enough to remember it, at a fraction of the cost.
+            n = min(len(self._replay), self.config.replay_per_round)
+            for i in self._rng.choice(len(self._replay), n, replace=False):
+                past = self._replay[int(i)]
+                c = int(self._rng.integers(len(past.boxes)))
+                events.append(_Event(past.inputs[c : c + 1], past.boxes[c : c + 1]))
+        if self.config.replay_size:
+            self._replay.append(event)
+        inputs = torch.cat([e.inputs for e in events])
+        heat_t, reg_t, mask_t = make_targets(
+            [b for e in events for b in e.boxes],
+            (image.shape[0] // STRIDE, image.shape[1] // STRIDE),
+        )
+        losses = []
+        for _ in range(self.config.steps_per_round):
+            feats = inputs if self.cached else channels_last(self.backbone(inputs))
+            heat, reg = self.head(feats)
+            loss = focal_loss(heat, heat_t) + box_loss(reg, reg_t, mask_t)
+            self._optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self._optimizer.step()
+            losses.append(float(loss.detach()))
+        return float(np.mean(losses))
+
+    def detect(
+        self, views: Sequence[View] | np.ndarray, threshold: float = 0.0
+    ) -> list[Detections]:
+        items: list[View] = list(views)
+        if not items:
+            return []
+        with torch.no_grad():
+            heat, reg = self.head(self._view_features(items))
+            decoded = decode(heat, reg, self.config.top_k, threshold)
+        return [Detections(b, s) for b, s in decoded]
+
+    def _view_features(self, items: list[View]) -> torch.Tensor:
+        """Channels-last backbone features of views, from the cache where they are there."""
+        if all(isinstance(v, int | np.integer) for v in items):
+            idx = [int(v) for v in items]
+            for i in idx:
+                self._prepared(i)
+            if self.cached:
+                assert self._features is not None
+                return self._features[idx]
+            assert self._views is not None
+            return channels_last(self.backbone(to_tensor(self._views[idx])))
+        images = np.stack(
+            [
+                self._prepared(int(v)) if isinstance(v, int | np.integer) else _check_view(v)
+                for v in items
+            ]
+        )
+        return channels_last(self.backbone(to_tensor(images)))
+
+    def _prepared(self, index: int) -> np.ndarray:
+        if self._views is None:
+            raise RuntimeError(
+                "no views prepared: call prepare(views) before naming views by index"
+            )
+        if not 0 <= index < self._views.shape[0]:
+            raise IndexError(f"view {index} not in the {self._views.shape[0]} prepared views")
+        return self._views[index]
+
+
+def _as_rows(box: np.ndarray | None) -> np.ndarray:
+    return np.zeros((0, 4)) if box is None else np.asarray(box, dtype=np.float64).reshape(1, 4)
+
+
+def _check_view(view: np.ndarray) -> np.ndarray:
+    if not isinstance(view, np.ndarray) or view.ndim != 3 or view.shape[-1] != 3:
+        raise ValueError(
+            f"a view must be an (H, W, 3) uint8 image, got {getattr(view, 'shape', view)}"
+        )
+    if view.dtype != np.uint8:
+        raise ValueError(f"a view must be uint8, got {view.dtype}")
+    return view

@@ -1,0 +1,64 @@
+"""The pretrained CenterNet weights: where they live, how they are checked, saved and loaded.
+
+The package ships a small pretrained file (``trainee/weights/centernet.pt``, made by
+``curiosity pretrain``) so that every episode starts from the same base model and nothing is
+downloaded. Files are loaded with ``weights_only=True``: a checkpoint is data, never code.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+BUILTIN = Path(__file__).parent / "weights" / "centernet.pt"
+FORMAT = "curiosity-centernet-1"
+
+
+class WeightsError(ValueError):
+    """A weights file that cannot be used; the message names the file and the problem."""
+
+
+def save_centernet(backbone: nn.Module, head: nn.Module, path: Path, meta: dict[str, Any]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "format": FORMAT,
+            "backbone": backbone.state_dict(),
+            "head": head.state_dict(),
+            "meta": meta,
+        },
+        tmp,
+    )
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint dictionary, validated as far as its format goes."""
+    if not path.is_file():
+        hint = " (build it with `curiosity pretrain`)" if path == BUILTIN else ""
+        raise WeightsError(f"{path}: weights file not found{hint}")
+    try:
+        doc = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt files
+        raise WeightsError(f"{path}: not a readable torch checkpoint ({exc})") from exc
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise WeightsError(f"{path}: not a Curiosity CenterNet checkpoint (format {FORMAT!r})")
+    return doc
+
+
+def load_centernet(backbone: nn.Module, head: nn.Module, path: Path | None = None) -> dict:
+    """Load weights into ``backbone`` and ``head``; returns the checkpoint's metadata."""
+    path = BUILTIN if path is None else Path(path)
+    doc = read_checkpoint(path)
+    for name, module in (("backbone", backbone), ("head", head)):
+        try:
+            module.load_state_dict(doc[name])
+        except (KeyError, RuntimeError) as exc:
+            raise WeightsError(f"{path}: {name} weights do not fit the network ({exc})") from exc
+    return dict(doc.get("meta", {}))
