@@ -1,4 +1,4 @@
-"""Subcommands that join the simulator and the trainee: ``pretrain`` and ``bench``."""
+"""Subcommands that join the simulator and the trainee: ``pretrain``, ``bench``, ``evaluate``."""
 
 from __future__ import annotations
 
@@ -55,6 +55,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--seed", type=int, default=0, help="scene seed")
     b.add_argument("--threads", type=_positive_int, default=2, help="torch threads")
     b.set_defaults(run=run_bench, subparser=b)
+    register_evaluate(sub)
+
+
+def register_evaluate(sub: argparse._SubParsersAction) -> None:
+    from sitl.cli import non_negative_int, parse_range
+
+    # Defaults come from here rather than EvalConfig so --help stays free of torch imports.
+    baselines = "random,orbit,jump7,jump10,hist0.2,hist0.7,uncertainty,oracle"
+    e = sub.add_parser(
+        "evaluate",
+        help="compare strategies on the same episodes (the paper's tables and plots)",
+        description="Run each strategy on the same seeded episodes (simulated scenes, or "
+        "recorded scene directories from evenly spaced start views) and write results.json, "
+        "table.md and plots of AP, interactions and ITB per time step.",
+    )
+    e.add_argument("--strategies", default=baselines, help=f"comma-separated (default {baselines})")
+    e.add_argument("--episodes", type=_positive_int, default=15, help="simulated episodes")
+    e.add_argument("--seed", type=non_negative_int, default=0, help="session seed")
+    e.add_argument("--budget", type=_positive_int, default=100, help="time budget T")
+    e.add_argument(
+        "--n-obs", type=parse_range, default=(10, 15), metavar="N|A-B", help="obstacles (10-15)"
+    )
+    e.add_argument("--decoys", type=non_negative_int, default=0, help="subject look-alikes")
+    e.add_argument("--detector", default="fast", help="trainee detector (fast, naive, ssd300)")
+    e.add_argument("--checkpoint", default=None, help="learned agent weights (strategy 'agent')")
+    e.add_argument(
+        "--scenes", nargs="+", type=Path, default=(), metavar="DIR", help="recorded scene dirs"
+    )
+    e.add_argument("--starts", type=_positive_int, default=5, help="start views per scene")
+    e.add_argument("--max-steps", type=_positive_int, default=None, help="step cap (4 T)")
+    e.add_argument("--workers", type=_positive_int, default=1, help="worker processes")
+    e.add_argument("--out", type=Path, required=True, help="output directory")
+    e.set_defaults(run=run_evaluate, subparser=e)
 
 
 def run_pretrain(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -85,4 +118,54 @@ def run_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         BenchConfig(detectors=names, repeats=args.repeats, seed=args.seed, threads=args.threads)
     )
     print(json.dumps(result, indent=2))
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from agent.coco import RecordingError
+    from agent.evaluate import EvalConfig, check_scenes, check_strategies, evaluate
+    from agent.report import format_table, write_results
+    from trainee.factory import DETECTORS
+
+    strategies = tuple(n.strip() for n in args.strategies.split(",") if n.strip())
+    if not strategies:
+        parser.error("--strategies: none given")
+    if args.detector not in DETECTORS:
+        parser.error(f"--detector: unknown {args.detector!r}; choose from {DETECTORS}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
+    try:
+        check_strategies(strategies, args.checkpoint)
+    except ValueError as exc:
+        parser.error(f"--strategies: {exc}")
+    try:
+        config = EvalConfig(
+            strategies=strategies,
+            episodes=args.episodes,
+            seed=args.seed,
+            budget=args.budget,
+            n_obs=args.n_obs,
+            decoys=args.decoys,
+            detector=args.detector,
+            checkpoint=args.checkpoint,
+            workers=args.workers,
+            scenes=tuple(str(d) for d in args.scenes),
+            starts=args.starts,
+            max_steps=args.max_steps,
+        )
+        env_config = config.env_config()
+    except ValueError as exc:
+        # Config messages start with the field at fault ("n_obs must be ..."): name the option.
+        option = "--" + str(exc).split(" ", 1)[0].replace("_", "-")
+        parser.error(f"{option}: {exc}")
+    if args.starts > env_config.orbit.n_views:
+        parser.error(f"--starts: at most {env_config.orbit.n_views} (views), got {args.starts}")
+    try:
+        check_scenes(config.scenes, env_config.orbit.n_views)
+    except RecordingError as exc:
+        parser.error(f"--scenes: {exc}")
+    results = evaluate(config)
+    paths = write_results(results, args.out)
+    log.info("results in %s (%s)", args.out, ", ".join(p.name for p in paths))
+    print(format_table(results), end="")
     return 0

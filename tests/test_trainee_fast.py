@@ -62,10 +62,13 @@ def test_training_on_a_wrong_box_lowers_ap(detector, spaces) -> None:
     train_orbit(detector, space, 30)
     trained = ap(detector, space)
     # Label an obstacle as the subject on every view where one is visible.
-    wrong = [(v, orbit.object_boxes[v, k]) for v in range(30)
-             for k in range(1, len(orbit.scene.objects))
-             if not np.isnan(orbit.object_boxes[v, k, 0])
-             and orbit.object_boxes[v, k, 2] - orbit.object_boxes[v, k, 0] >= 6][:30]
+    wrong = [
+        (v, orbit.object_boxes[v, k])
+        for v in range(30)
+        for k in range(1, len(orbit.scene.objects))
+        if not np.isnan(orbit.object_boxes[v, k, 0])
+        and orbit.object_boxes[v, k, 2] - orbit.object_boxes[v, k, 0] >= 6
+    ][:30]
     assert len(wrong) >= 20
     for v, box in wrong:
         detector.training_round(v, box)
@@ -134,8 +137,9 @@ def test_naive_mode_trains_the_whole_network(spaces) -> None:
     assert ap(naive, space) > before + 0.2
 
 
-@pytest.mark.parametrize("box", [[np.nan, 1, 5, 5], [10, 10, 5, 20], [-50, -50, -10, -10],
-                                 [0, 0, 500, 20]])
+@pytest.mark.parametrize(
+    "box", [[np.nan, 1, 5, 5], [10, 10, 5, 20], [-50, -50, -10, -10], [0, 0, 500, 20]]
+)
 def test_malformed_boxes_are_rejected_and_nothing_is_trained(detector, spaces, box) -> None:
     space = spaces[0]
     detector.reset(6)
@@ -160,7 +164,7 @@ def test_bad_weights_files_are_named(tmp_path) -> None:
         CenterNetDetector(CenterNetConfig(weights=str(tmp_path / "none.pt")))
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"garbage")
-    with pytest.raises(WeightsError, match="junk.pt"):
+    with pytest.raises(WeightsError, match=r"junk\.pt"):
         CenterNetDetector(CenterNetConfig(weights=str(junk)))
     other = tmp_path / "other.pt"
     torch.save({"something": torch.zeros(3)}, other)

@@ -40,14 +40,15 @@ class Backbone(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
+        # Cheap early layers (most pixels, least meaning), width where the cells are few.
         self.layers = nn.Sequential(
-            _block(3, 24, 2),
-            _block(24, 24),
-            _block(24, 48, 2),
-            _block(48, 48),
-            _block(48, FEATURES, 2),
+            _block(3, 16, 2),
+            _block(16, 32, 2),
+            _block(32, 32),
+            _block(32, FEATURES, 2),
             _block(FEATURES, FEATURES),
             _block(FEATURES, FEATURES, dilation=2),  # context: a subject is 2-6 cells wide
+            _block(FEATURES, FEATURES, dilation=3),
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -116,7 +116,8 @@ class CenterNetDetector:
         )
         self._views: np.ndarray | None = None
         self._features: torch.Tensor | None = None  # (N, h, w, C): the views as they are
-        self._copies: dict[int, tuple[torch.Tensor, np.ndarray]] = {}  # view -> features, affines
+        self._copy_features = torch.zeros(0)  # (N, copies, h, w, C): views and their copies
+        self._matrices = np.zeros((0, 0, 2, 3))  # (N, copies, 2, 3): each copy's affine
         self.reset()
 
     @property
@@ -138,38 +139,56 @@ class CenterNetDetector:
         self._replay: deque[_Event] = deque(maxlen=max(self.config.replay_size, 1))
         self._seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
         self._rng = np.random.default_rng(self._seed)
-        self._copies = {}
+
+    def snapshot(self) -> dict:
+        """Everything a training round changes, so a look-ahead can try one and undo it."""
+        state = {
+            "head": copy.deepcopy(self.head.state_dict()),
+            "optimizer": copy.deepcopy(self._optimizer.state_dict()),
+            "replay": list(self._replay),
+            "rng": copy.deepcopy(self._rng.bit_generator.state),
+        }
+        if not self.cached:
+            state["backbone"] = copy.deepcopy(self.backbone.state_dict())
+        return state
+
+    def restore(self, state: dict) -> None:
+        """Undo every training round since :meth:`snapshot` returned ``state``."""
+        self.head.load_state_dict(state["head"])
+        if "backbone" in state:
+            self.backbone.load_state_dict(state["backbone"])
+        self._optimizer.load_state_dict(state["optimizer"])
+        self._replay = deque(state["replay"], maxlen=self._replay.maxlen)
+        self._rng.bit_generator.state = state["rng"]
 
     def prepare(self, views: np.ndarray) -> None:
+        """Register the views and, in cached mode, compute every feature the episode will use.
+
+        One batched backbone pass covers each view and its ``copies - 1`` augmented copies:
+        several times cheaper than computing copies view by view on first use (per-call
+        overhead dominates batches of a few 128 px images), and most strategies visit most
+        views. Each view's copies come from a generator seeded by the episode seed and the
+        view index, so they do not depend on the order of anything else.
+        """
         if views.ndim != 4 or views.shape[-1] != 3 or views.dtype != np.uint8:
             raise ValueError(f"views must be (N, H, W, 3) uint8, got {views.shape} {views.dtype}")
         self._views = views
-        self._copies = {}
-        if self.cached:
-            with torch.no_grad():
-                self._features = channels_last(self.backbone(to_tensor(views)))
-
-    def _augmented_copies(self, view: int) -> tuple[torch.Tensor, np.ndarray]:
-        """Features and affine matrices of a prepared view's copies, computed on first use.
-
-        Each view's copies come from their own generator, seeded by the episode seed and the
-        view index, so they do not depend on the order in which views are first trained on.
-        """
-        if view not in self._copies:
-            image, k, aug = self._prepared(view), self.config.copies, self.config.augment
-            rng = np.random.default_rng((self._seed, view))
-            matrices = np.empty((k, 2, 3))
-            images = np.empty((k - 1, *image.shape), dtype=np.uint8)
-            matrices[0] = IDENTITY
+        if not self.cached:
+            return
+        n, k, aug = views.shape[0], self.config.copies, self.config.augment
+        matrices = np.empty((n, k, 2, 3))
+        images = np.empty((n, k, *views.shape[1:]), dtype=np.uint8)
+        for v in range(n):
+            rng = np.random.default_rng((self._seed, v))
+            matrices[v, 0], images[v, 0] = IDENTITY, views[v]
             for c in range(1, k):
-                matrices[c] = random_affine(rng, aug, image.shape[:2])
-                images[c - 1] = colour_jitter(apply_affine(image, matrices[c]), rng, aug)
-            assert self._features is not None
-            with torch.no_grad():
-                extra = channels_last(self.backbone(to_tensor(images))) if k > 1 else None
-            feats = self._features[view : view + 1]
-            self._copies[view] = (feats if extra is None else torch.cat([feats, extra]), matrices)
-        return self._copies[view]
+                matrices[v, c] = random_affine(rng, aug, views.shape[1:3])
+                images[v, c] = colour_jitter(apply_affine(views[v], matrices[v, c]), rng, aug)
+        with torch.no_grad():
+            feats = channels_last(self.backbone(to_tensor(images.reshape(n * k, *views.shape[1:]))))
+        self._copy_features = feats.view(n, k, *feats.shape[1:])
+        self._features = self._copy_features[:, 0]
+        self._matrices = matrices
 
     def _event(self, view: View, box: np.ndarray | None) -> _Event:
         """The inputs and per-copy labels of a training event on ``view`` labelled ``box``."""
@@ -177,7 +196,7 @@ class CenterNetDetector:
         if isinstance(view, int | np.integer):
             image = self._prepared(int(view))
             if self.cached:
-                feats, matrices = self._augmented_copies(int(view))
+                feats, matrices = self._copy_features[int(view)], self._matrices[int(view)]
                 moved = [
                     transform_box(box, m, image.shape[:2], aug.min_box_fraction) for m in matrices
                 ]

@@ -1,0 +1,388 @@
+"""Evaluation harness: every strategy on the same episodes, scored as the paper's tables are.
+
+The paper (Section 5) compares strategies by final AP ``P_T``, interactions ``sum u`` and the mean
+incremental training benefit ``ITB(1, T) = (P_T - P_1) / sum_{x=1..T} u_x``. Its tables are
+*ratios of episode means* (Eq. 2 applied to the episode-averaged curves; see REFERENCE.md
+section 1), not means of per-episode ratios, so :func:`summarize` reports that as ``itb`` and
+the mean of ratios only alongside, as ``itb_per_episode_mean``: the two differ whenever
+interactions and gains vary between episodes, and only the first reproduces the tables.
+
+Episodes are planned before anything runs (:func:`plan_episodes`) so that every strategy sees
+the same scenes, start views and trainee randomness, in any process: a plan item fully
+determines its episode, which is what lets ``workers > 1`` give results identical to one worker.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import inspect
+import logging
+import multiprocessing
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from agent.env import EnvConfig, OrbitEnv
+from agent.orbit import OrbitConfig
+from agent.policies import BASELINES, Policy, make_policy
+from agent.pretraining import SEED_OFFSET
+from agent.report import format_table, write_results
+from sitl.world import SceneConfig
+
+log = logging.getLogger(__name__)
+
+EPISODE_SEED_STRIDE = 1000
+"""Episode ``i`` of evaluation seed ``s`` uses seed ``s * EPISODE_SEED_STRIDE + i``."""
+AGENT = "agent"
+"""Strategy name of the learned curiosity agent (needs ``checkpoint``)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation session; the defaults are the paper's simulation protocol."""
+
+    strategies: tuple[str, ...] = BASELINES
+    """Strategy names (``make_policy`` names, or ``"agent"``); results keep this order."""
+    episodes: int = 15
+    """Simulated episodes per strategy (paper: 15). Ignored when ``scenes`` is given."""
+    seed: int = 0
+    """Session seed: fixes every episode's scene, start view and trainee randomness."""
+    budget: int = 100
+    """Time budget T per episode (paper: 100 in simulation, 240 in the field)."""
+    n_obs: tuple[int, int] = (10, 15)
+    """Inclusive range of obstacles in simulated scenes (paper: 10-15)."""
+    decoys: int = 0
+    """Decoys (subject look-alikes) in simulated scenes."""
+    detector: str = "fast"
+    """Trainee detector, as in :class:`EnvConfig`."""
+    checkpoint: str | None = None
+    """Weights of the learned agent; required when ``"agent"`` is among the strategies."""
+    workers: int = 1
+    """Processes running (strategy, episode) jobs; 1 runs everything in this process."""
+    scenes: tuple[str, ...] = ()
+    """Recorded scene directories (COCO, see agent.coco); empty: simulated scenes."""
+    starts: int = 5
+    """Field protocol: each recorded scene is run from this many evenly spaced start views."""
+    max_steps: int | None = None
+    """Cap on all steps of an episode, timed or not; None: ``4 * budget``."""
+
+    def __post_init__(self) -> None:
+        if self.max_steps is None:
+            object.__setattr__(self, "max_steps", 4 * self.budget)
+        for name in ("episodes", "budget", "workers", "starts"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.strategies:
+            raise ValueError("strategies must not be empty")
+        if len(set(self.strategies)) != len(self.strategies):
+            raise ValueError(f"strategies repeat a name: {list(self.strategies)}")
+        # Episode seeds must not collide across sessions nor reach the pretraining scenes.
+        if self.episodes > EPISODE_SEED_STRIDE:
+            raise ValueError(f"episodes must be <= {EPISODE_SEED_STRIDE}, got {self.episodes}")
+        if not 0 <= self.seed < SEED_OFFSET // EPISODE_SEED_STRIDE - 1:
+            raise ValueError(
+                f"seed must be in [0, {SEED_OFFSET // EPISODE_SEED_STRIDE - 1}), got {self.seed}"
+            )
+        assert self.max_steps is not None
+        if self.max_steps < self.budget:
+            raise ValueError(f"max_steps ({self.max_steps}) must be >= budget ({self.budget})")
+
+    def env_config(self) -> EnvConfig:
+        """The environment every episode runs in (raises ValueError on a bad scene range)."""
+        assert self.max_steps is not None
+        scene = SceneConfig(n_obs=tuple(self.n_obs), decoys=self.decoys)
+        return EnvConfig(
+            scene=scene, budget=self.budget, max_steps=self.max_steps, detector=self.detector
+        )
+
+
+@dataclass(frozen=True)
+class PlanItem:
+    """Everything that decides one episode apart from the strategy."""
+
+    index: int
+    seed: int
+    """Seed of ``env.reset`` (the trainee's randomness)."""
+    policy_seed: int
+    """Seed of the policy (the random baseline), independent of the environment's stream."""
+    start_view: int
+    scene_seed: int | None = None
+    """Simulated scene seed; None for a recorded scene."""
+    scene: str | None = None
+    """Recorded scene directory; None for a simulated scene."""
+
+    def options(self, spaces: dict[str, Any]) -> dict[str, Any]:
+        """``env.reset`` options; ``spaces`` maps recorded scene dirs to loaded spaces."""
+        if self.scene is not None:
+            return {"space": spaces[self.scene], "start_view": self.start_view}
+        return {"scene_seed": self.scene_seed, "start_view": self.start_view}
+
+
+def _derived(seed: int, stream: int) -> int:
+    """A seed for ``stream`` of episode ``seed``, independent of the env's own generator
+    (gymnasium seeds ``np_random`` from ``seed`` itself, so reusing it would correlate)."""
+    return int(np.random.SeedSequence([seed, stream]).generate_state(1)[0])
+
+
+def plan_episodes(config: EvalConfig, n_views: int | None = None) -> list[PlanItem]:
+    """The episodes every strategy runs, in order.
+
+    Simulated: episode ``i`` has seed ``seed * 1000 + i`` (far below the pretraining seeds at
+    10,000,000), the scene of that seed and a random start view drawn from it. Recorded: each
+    scene directory from ``starts`` evenly spaced start views (0, 6, 12, ... for 5 of 30).
+    """
+    n = n_views or OrbitConfig().n_views
+    base = config.seed * EPISODE_SEED_STRIDE
+    if not config.scenes:
+        return [
+            PlanItem(
+                index=i,
+                seed=base + i,
+                policy_seed=_derived(base + i, 1),
+                start_view=int(np.random.default_rng(_derived(base + i, 2)).integers(n)),
+                scene_seed=base + i,
+            )
+            for i in range(config.episodes)
+        ]
+    items = []
+    for scene in config.scenes:
+        for j in range(config.starts):
+            k = len(items)
+            items.append(
+                PlanItem(
+                    index=k,
+                    seed=base + k,
+                    policy_seed=_derived(base + k, 1),
+                    start_view=j * n // config.starts,
+                    scene=str(scene),
+                )
+            )
+    return items
+
+
+def check_strategies(strategies: tuple[str, ...], checkpoint: str | None) -> None:
+    """Raise ValueError naming the first strategy that cannot be built."""
+    for name in strategies:
+        if name == AGENT:
+            _agent_factory(checkpoint)
+        elif name != "oracle":  # the oracle needs an env; its name alone is valid
+            make_policy(name)
+
+
+def check_scenes(scenes: tuple[str, ...], n_views: int) -> dict[str, Any]:
+    """Load recorded scenes (raises agent.coco.RecordingError, a ValueError, on a bad one)."""
+    from agent.coco import RecordingError, read_space
+
+    spaces = {}
+    for scene in scenes:
+        space = read_space(Path(scene))
+        if space.n_views != n_views:
+            raise RecordingError(f"{scene}: has {space.n_views} views, the orbit {n_views}")
+        spaces[str(scene)] = space
+    return spaces
+
+
+def _agent_factory(checkpoint: str | None) -> Any:
+    if checkpoint is None:
+        raise ValueError("strategy 'agent' needs a checkpoint (--checkpoint PATH)")
+    if "checkpoint" not in inspect.signature(make_policy).parameters:
+        raise ValueError(
+            "strategy 'agent' is not available yet: agent.policies.make_policy has no "
+            "'checkpoint' parameter to load the learned agent with"
+        )
+    return make_policy
+
+
+def build_policy(name: str, env: OrbitEnv, checkpoint: str | None = None) -> Policy:
+    """A fresh policy for one episode; ``"agent"`` loads the learned agent from ``checkpoint``."""
+    if name == AGENT:
+        return _agent_factory(checkpoint)(name, env, checkpoint=checkpoint)
+    return make_policy(name, env)
+
+
+def run_episode(
+    strategy: str,
+    env: OrbitEnv,
+    policy: Policy,
+    plan_item: PlanItem,
+    spaces: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run one episode to the budget (or the step cap); returns its raw curves.
+
+    ``P`` is [P_0..P_t] and ``u`` [u_1..u_t] with t = T unless the episode was truncated, in
+    which case ``truncated`` is true and :func:`summarize` pads the curves.
+    """
+    observation, info = env.reset(seed=plan_item.seed, options=plan_item.options(spaces or {}))
+    policy.reset(seed=plan_item.policy_seed)
+    done = False
+    while not done:
+        observation, _, terminated, truncated, info = env.step(policy.act(observation, info))
+        done = terminated or truncated
+    return {
+        "strategy": strategy,
+        "index": plan_item.index,
+        "seed": plan_item.seed,
+        "scene_seed": plan_item.scene_seed,
+        "scene": plan_item.scene,
+        "start_view": plan_item.start_view,
+        "P": [float(p) for p in env.P],
+        "u": [int(x) for x in env.u],
+        "actions": [int(a) for a in env.actions],
+        "truncated": len(env.u) < env.config.budget,
+    }
+
+
+def _ratio(num: float, den: float) -> float | None:
+    return None if den <= 0 else float(num / den)
+
+
+def summarize(episodes: list[dict[str, Any]], budget: int) -> dict[str, Any]:
+    """Averages over episodes, the paper's way (see the module docstring).
+
+    A truncated episode (fewer than ``budget`` timed steps) is padded with its last P and u = 0,
+    i.e. it keeps its final AP and asks no more. ``itb`` is (mean P_T - mean P_1) / mean sum u;
+    ``itb_per_episode_mean`` averages per-episode ratios over the episodes that asked at least
+    once (a ratio with sum u = 0 is undefined); ``itb_skipped`` counts those left out.
+    ``itb_curve[i - 1]`` is ITB(1, i) of the averaged curves. Undefined ratios are None.
+    """
+    if not episodes:
+        raise ValueError("summarize needs at least one episode")
+    t = budget
+    curves, asks, truncated = [], [], 0
+    for ep in episodes:
+        p, u = list(ep["P"]), list(ep["u"])
+        if len(p) != len(u) + 1 or len(u) > t:
+            raise ValueError(f"episode {ep.get('seed')}: {len(p)} P and {len(u)} u for T={t}")
+        if len(u) < t:
+            truncated += 1
+            p += [p[-1]] * (t - len(u))
+            u += [0] * (t - len(u))
+        curves.append(p)
+        asks.append(u)
+    p_arr, u_arr = np.asarray(curves, dtype=float), np.asarray(asks, dtype=float)
+    mean_p = p_arr.mean(axis=0)
+    mean_u_cum = np.cumsum(u_arr, axis=1).mean(axis=0)
+    sums = u_arr.sum(axis=1)
+    per_episode = [(p_arr[k, t] - p_arr[k, 1]) / sums[k] for k in range(len(curves)) if sums[k] > 0]
+    return {
+        "P_T": float(mean_p[t]),
+        "P_0": float(mean_p[0]),
+        "P_1": float(mean_p[1]),
+        "sum_u": float(sums.mean()),
+        "itb": _ratio(mean_p[t] - mean_p[1], sums.mean()),
+        "itb_per_episode_mean": float(np.mean(per_episode)) if per_episode else None,
+        "itb_skipped": len(curves) - len(per_episode),
+        "truncated": truncated,
+        "mean_P": mean_p.tolist(),
+        "mean_u_cum": mean_u_cum.tolist(),
+        "itb_curve": [_ratio(mean_p[i] - mean_p[1], mean_u_cum[i - 1]) for i in range(1, t + 1)],
+        "episodes": list(episodes),
+    }
+
+
+def add_imp_vs_random(strategies: dict[str, dict[str, Any]]) -> None:
+    """Set each summary's ``imp_vs_random`` = itb / random's itb (None without random)."""
+    base = strategies.get("random", {}).get("itb")
+    for summary in strategies.values():
+        itb = summary["itb"]
+        summary["imp_vs_random"] = None if itb is None or not base else float(itb / base)
+
+
+# -- running ---------------------------------------------------------------------------------
+@dataclass
+class _Runner:
+    """One process's environment and loaded scenes, reused across its jobs."""
+
+    config: EvalConfig
+    spaces: dict[str, Any] = field(default_factory=dict)
+    env: OrbitEnv | None = None
+
+    def run(self, strategy: str, item: PlanItem) -> dict[str, Any]:
+        if self.env is None:
+            self.env = OrbitEnv(self.config.env_config())
+        if item.scene is not None and item.scene not in self.spaces:
+            self.spaces.update(check_scenes((item.scene,), self.env.config.orbit.n_views))
+        policy = build_policy(strategy, self.env, self.config.checkpoint)
+        return run_episode(strategy, self.env, policy, item, self.spaces)
+
+
+_WORKER: _Runner | None = None
+
+
+def _init_worker(config: EvalConfig) -> None:
+    import torch
+
+    global _WORKER
+    torch.set_num_threads(1)  # the pool is the parallelism; threads would only contend
+    _WORKER = _Runner(config)
+
+
+def _worker_job(strategy: str, item: PlanItem) -> dict[str, Any]:
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.run(strategy, item)
+
+
+def evaluate(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
+    """Run every strategy on the planned episodes; returns ``{"config", "strategies"}``."""
+    env_config = config.env_config()
+    check_strategies(config.strategies, config.checkpoint)
+    spaces = check_scenes(config.scenes, env_config.orbit.n_views)
+    plan = plan_episodes(config, env_config.orbit.n_views)
+    jobs = [(s, item) for s in config.strategies for item in plan]
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    bar = tqdm(total=len(jobs), desc="evaluate", unit="episode", disable=not progress)
+    if config.workers == 1:
+        runner = _Runner(config, spaces=spaces)
+        for strategy, item in jobs:
+            done[strategy, item.index] = runner.run(strategy, item)
+            bar.update()
+    else:
+        # spawn: forking a process that has already run torch's thread pool can deadlock.
+        with concurrent.futures.ProcessPoolExecutor(
+            max_workers=min(config.workers, len(jobs)),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(config,),
+        ) as pool:
+            futures = {pool.submit(_worker_job, s, item): (s, item.index) for s, item in jobs}
+            for future in concurrent.futures.as_completed(futures):
+                done[futures[future]] = future.result()
+                bar.update()
+    bar.close()
+    strategies = {
+        s: summarize([done[s, item.index] for item in plan], config.budget)
+        for s in config.strategies
+    }
+    add_imp_vs_random(strategies)
+    for name, summary in strategies.items():
+        log.info(
+            "%s: P_T %.3f, sum u %.2f, ITB %s, truncated %d",
+            name,
+            summary["P_T"],
+            summary["sum_u"],
+            summary["itb"],
+            summary["truncated"],
+        )
+    return {
+        "config": asdict(config),
+        "plan": [asdict(item) for item in plan],
+        "strategies": strategies,
+    }
+
+
+__all__ = [
+    "AGENT",
+    "EvalConfig",
+    "PlanItem",
+    "add_imp_vs_random",
+    "build_policy",
+    "evaluate",
+    "format_table",
+    "plan_episodes",
+    "run_episode",
+    "summarize",
+    "write_results",
+]

@@ -1,0 +1,253 @@
+"""Strategies for the curiosity environment, all behind one protocol.
+
+The evaluation harness knows only :class:`Policy`: the learned agent and every baseline act on
+the same observation (the 84x84x5 state and the position) and the same ``info``, which the
+environment builds from that state (tracked box, step). The paper's baselines (Section 5.3):
+
+- ``random``: a uniformly random action;
+- ``orbit``: ask, then keep moving right, training on the tracked box, and ask again whenever
+  the track fails;
+- ``jumpN``: ask, then move right N times (training while tracked), then ask again;
+- ``histT``: move right each step, and ask when the colour histogram of the view correlates
+  below T with that of the last annotated view.
+
+Two stronger references the paper did not have:
+
+- ``uncertainty``: active learning's uncertainty (margin) sampling; move and train while
+  tracked, and when the track is lost, ask only if the detector is unsure of the current view;
+- ``oracle``: privileged look-ahead that tries asking and moving on a copy of the trainee and
+  takes the best reward over a short horizon: a reference ceiling, not a deployable strategy.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from agent.env import LEFT, REQUEST, RIGHT, STAY, OrbitEnv, reward
+from trainee.metrics import average_precision
+
+Observation = dict[str, np.ndarray]
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """A strategy: reset at each episode, then one action per step."""
+
+    name: str
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int: ...
+
+
+def tracked(observation: Observation) -> bool:
+    """Whether the state shows a tracked (or just annotated) box: channel 3."""
+    return bool(observation["image"][..., 3].any())
+
+
+class RandomPolicy:
+    name = "random"
+
+    def reset(self, seed: int | None = None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        return int(self._rng.integers(4))
+
+
+class OrbitPolicy:
+    """Keep moving right; ask whenever nothing is tracked. After an answer of "not visible"
+    it moves on, so across an obstruction it asks once per view, as the paper describes."""
+
+    name = "orbit"
+
+    def reset(self, seed: int | None = None) -> None:
+        self._asked = False
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        if tracked(observation) or self._asked:
+            self._asked = False
+            return RIGHT
+        self._asked = True
+        return REQUEST
+
+
+class JumpPolicy:
+    """Ask, then move right ``n`` times (training while the track holds), then ask again."""
+
+    def __init__(self, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"jump n must be >= 1, got {n}")
+        self.n = n
+        self.name = f"jump{n}"
+
+    def reset(self, seed: int | None = None) -> None:
+        self._moves = None  # None: nothing asked yet
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        if self._moves is None or self._moves >= self.n:
+            self._moves = 0
+            return REQUEST
+        self._moves += 1
+        return RIGHT
+
+
+HIST_CROP = 0.5
+"""Side of the central region whose histogram is compared, as a fraction of the view."""
+
+
+def colour_histogram(image: np.ndarray) -> np.ndarray:
+    """Normalised hue-saturation histogram (30 x 32 bins) of the view's central region.
+
+    The camera is aimed at the subject, so the centre is where the subject and what hides it
+    are; over the whole view our flat-coloured ground dominates every histogram and views
+    12-84 degrees apart still correlate above 0.9.
+    """
+    rgb = np.ascontiguousarray(image[..., :3])
+    n = rgb.shape[0]
+    a = round(n * (1 - HIST_CROP) / 2)
+    hsv = cv2.cvtColor(np.ascontiguousarray(rgb[a : n - a, a : n - a]), cv2.COLOR_RGB2HSV)
+    hist = cv2.calcHist([hsv], [0, 1], None, [30, 32], [0, 180, 0, 256])
+    return cv2.normalize(hist, hist).flatten()
+
+
+class HistogramPolicy:
+    """Move right each step; ask when the view's histogram correlation with the last
+    annotated view drops below ``threshold``."""
+
+    def __init__(self, threshold: float) -> None:
+        if not -1.0 <= threshold <= 1.0:
+            raise ValueError(f"histogram threshold must be in [-1, 1], got {threshold}")
+        self.threshold = threshold
+        self.name = f"hist{threshold:g}"
+
+    def reset(self, seed: int | None = None) -> None:
+        self._reference: np.ndarray | None = None
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        hist = colour_histogram(observation["image"])
+        if self._reference is None or (
+            cv2.compareHist(self._reference, hist, cv2.HISTCMP_CORREL) < self.threshold
+        ):
+            self._reference = hist
+            return REQUEST
+        return RIGHT
+
+
+def detection_margin(observation: Observation) -> float:
+    """Gap between the two most confident detections drawn in the state (channel 4).
+
+    Detections are drawn as filled boxes of value 255 c, so the distinct values of the channel
+    are the visible confidences. A small gap means the detector cannot tell which object is
+    the subject: margin sampling, the detection form of uncertainty sampling. (The best
+    confidence alone does not work here: the base model is a confident objectness detector
+    that scores obstacles as highly as the subject.)
+    """
+    values = np.unique(observation["image"][..., 4])[::-1] / 255.0
+    values = values[values > 0]
+    if len(values) == 0:
+        return 0.0
+    return float(values[0] - (values[1] if len(values) > 1 else 0.0))
+
+
+class UncertaintyPolicy:
+    """Uncertainty sampling: while tracked, move and train; once the track is lost, ask
+    where the detector is unsure (detection margin below ``margin``), else move on."""
+
+    name = "uncertainty"
+
+    def __init__(self, margin: float = 0.3) -> None:
+        self.margin = margin
+
+    def reset(self, seed: int | None = None) -> None:
+        self._asked_here = False
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        if tracked(observation):
+            self._asked_here = False
+            return RIGHT
+        if detection_margin(observation) < self.margin and not self._asked_here:
+            self._asked_here = True
+            return REQUEST
+        self._asked_here = False
+        return RIGHT
+
+
+class OraclePolicy:
+    """Privileged look-ahead on a copy of the trainee: a reference ceiling, not a strategy.
+
+    It tries asking and moving on a snapshot of the trainee and keeps the better reward summed
+    over ``horizon`` steps. A label (asked, or the current track) is followed by the training
+    rounds a perfect tracker would give on the next views to the right, using their true boxes:
+    a one-step look-ahead is too myopic here, since a single round on a good box can lower AP
+    before the next rounds raise it. Without a label, moving is worth nothing. It reads the
+    ground truth and the trainee directly, which no deployable policy can.
+    """
+
+    name = "oracle"
+
+    def __init__(self, env: OrbitEnv, horizon: int = 3) -> None:
+        if horizon < 1:
+            raise ValueError(f"oracle horizon must be >= 1, got {horizon}")
+        self.env = env
+        self.horizon = horizon
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def _value(self, box: np.ndarray | None, requested: bool) -> float:
+        env = self.env
+        space, n = env.space, env.space.n_views
+        snapshot = env.detector.snapshot()
+        try:
+            total, ap = 0.0, env.ap
+            view, label = env.view, box
+            for step in range(self.horizon):
+                env.detector.training_round(view, label)
+                new = average_precision(env.detector.detect(range(n)), space.boxes)
+                total += reward(env.config, new - ap, requested and step == 0)
+                ap = new
+                view = env.config.orbit.neighbour(view, -1)
+                label = space.box(view)
+                if label is None:
+                    break
+            return total
+        finally:
+            env.detector.restore(snapshot)
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        env = self.env
+        ask = self._value(env.space.box(env.view), True)
+        move = self._value(env.tracked, False) if env.tracked is not None else 0.0
+        return REQUEST if ask > move else RIGHT
+
+
+BASELINES = ("random", "orbit", "jump7", "jump10", "hist0.2", "hist0.7", "uncertainty", "oracle")
+
+
+def make_policy(name: str, env: OrbitEnv | None = None) -> Policy:
+    """A policy by strategy name: random, orbit, jumpN, histT, uncertainty, oracle."""
+    if name == "random":
+        return RandomPolicy()
+    if name == "orbit":
+        return OrbitPolicy()
+    if name == "uncertainty":
+        return UncertaintyPolicy()
+    if name == "oracle":
+        if env is None:
+            raise ValueError("the oracle needs the environment it looks ahead in")
+        return OraclePolicy(env)
+    if m := re.fullmatch(r"jump(\d+)", name):
+        return JumpPolicy(int(m.group(1)))
+    if m := re.fullmatch(r"hist(-?\d*\.?\d+)", name):
+        return HistogramPolicy(float(m.group(1)))
+    raise ValueError(
+        f"unknown strategy {name!r}: use random, orbit, jumpN, histT, uncertainty, oracle or agent"
+    )
+
+
+__all__ = ["BASELINES", "LEFT", "REQUEST", "RIGHT", "STAY", "Policy", "make_policy"]

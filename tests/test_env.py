@@ -1,0 +1,158 @@
+"""The curiosity environment: Algorithm 1's semantics, the time budget, the reward."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from agent import ENV_ID
+from agent.env import LEFT, REQUEST, RIGHT, STAY, EnvConfig, OrbitEnv, draw_state, reward
+from trainee.detector import Detections
+from trainee.fast import CenterNetDetector
+
+
+class RecordingDetector(CenterNetDetector):
+    """The real fast detector, also noting which training rounds it was asked for."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rounds: list[tuple[int, np.ndarray | None]] = []
+
+    def training_round(self, view, box):
+        self.rounds.append((int(view), None if box is None else np.array(box)))
+        return super().training_round(view, box)
+
+
+@pytest.fixture(scope="module")
+def env() -> OrbitEnv:
+    return OrbitEnv(EnvConfig(budget=12, max_steps=30), detector=RecordingDetector())
+
+
+def test_registered_and_passes_the_gymnasium_checker() -> None:
+    e = gym.make(ENV_ID, config=EnvConfig(budget=5, max_steps=10))
+    check_env(e.unwrapped, skip_render_check=True)
+    e.close()
+
+
+def find_start(env: OrbitEnv, seed: int = 3) -> int:
+    """A start view whose subject is visible in it and in the next view to the right."""
+    env.reset(seed=seed, options={"scene_seed": 77})
+    for v in range(30):
+        if env.space.box(v) is not None and env.space.box((v - 1) % 30) is not None:
+            return v
+    raise AssertionError("no visible pair of views")
+
+
+def test_request_trains_on_the_truth_and_starts_the_tracker(env: OrbitEnv) -> None:
+    start = find_start(env)
+    obs, info = env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    env.detector.rounds.clear()
+    obs, _r, *_, info = env.step(REQUEST)
+    ((view, box),) = env.detector.rounds
+    assert view == start and np.allclose(box, env.space.box(start))
+    assert info["trained"] and info["u"] == 1 and info["tracked_box"] is not None
+    assert obs["image"][..., 3].max() == 255  # the tracked box is drawn in the state
+
+
+def test_move_trains_on_the_previous_view_then_moves(env: OrbitEnv) -> None:
+    start = find_start(env)
+    env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    env.step(REQUEST)
+    tracked_before = env.tracked.copy()
+    env.detector.rounds.clear()
+    obs, _r, _term, _trunc, info = env.step(RIGHT)
+    ((view, box),) = env.detector.rounds
+    assert view == start and np.allclose(box, tracked_before)  # trained during transit
+    assert info["view"] == (start - 1) % 30
+    assert obs["position"][0] == pytest.approx(env.config.orbit.azimuth_deg(info["view"]) / 360)
+    env.step(LEFT)
+    assert env.view == start
+
+
+def test_stay_without_a_track_trains_nothing_and_costs_no_time(env: OrbitEnv) -> None:
+    env.reset(seed=4, options={"scene_seed": 78})
+    env.detector.rounds.clear()
+    for _ in range(5):
+        _, r, _term, _trunc, info = env.step(STAY)
+        assert not info["trained"] and r == 0.0
+    assert env.detector.rounds == [] and env.time == 0 and env.steps == 5
+    assert len(env.P) == 1  # no time step has passed
+
+
+def test_stay_with_a_track_trains_on_the_tracked_box(env: OrbitEnv) -> None:
+    start = find_start(env)
+    env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    env.step(REQUEST)
+    env.detector.rounds.clear()
+    _, _, _, _, info = env.step(STAY)
+    assert len(env.detector.rounds) == 1 and env.detector.rounds[0][0] == start
+    assert info["time"] == 2
+
+
+def test_moves_without_a_track_cost_time_but_train_nothing(env: OrbitEnv) -> None:
+    env.reset(seed=4, options={"scene_seed": 78})
+    env.detector.rounds.clear()
+    for _ in range(3):
+        _, r, *_ = env.step(RIGHT)
+        assert r == 0.0
+    assert env.detector.rounds == [] and env.time == 3
+
+
+def test_budget_ends_the_episode_and_max_steps_truncates_it(env: OrbitEnv) -> None:
+    env.reset(seed=5, options={"scene_seed": 79})
+    for t in range(12):
+        *_, term, trunc, info = env.step(RIGHT)
+        assert term == (t == 11) and not trunc
+    assert len(env.P) == 13 and len(env.u) == 12
+    env.reset(seed=5, options={"scene_seed": 79})
+    for _s in range(30):
+        *_, term, trunc, info = env.step(STAY)
+    assert trunc and not term and info["steps"] == 30
+
+
+def test_reward_formula_by_hand() -> None:
+    cfg = EnvConfig()
+    assert reward(cfg, 0.05, False) == pytest.approx(0.8 * 0.5)
+    assert reward(cfg, 0.05, True) == pytest.approx(0.8 * 0.5 - 0.2)
+    assert reward(cfg, 0.3, False) == pytest.approx(0.8)  # clipped at +1
+    assert reward(cfg, -0.5, True) == pytest.approx(-0.8 - 0.2)  # clipped at -1
+    assert reward(EnvConfig(w_p=0.5), 0.0, True) == pytest.approx(-0.5)
+
+
+def test_step_rewards_follow_the_ap_curve(env: OrbitEnv) -> None:
+    start = find_start(env)
+    env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    for a in (REQUEST, RIGHT, RIGHT, REQUEST, STAY):
+        before = env.ap
+        _, r, *_ = env.step(a)
+        assert r == pytest.approx(reward(env.config, env.ap - before, a == REQUEST))
+
+
+def test_same_seed_same_trajectory(env: OrbitEnv) -> None:
+    runs = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=11)
+        rng = np.random.default_rng(0)
+        trace = [obs["image"].tobytes()]
+        for _ in range(10):
+            obs, r, *_ = env.step(int(rng.integers(4)))
+            trace += [obs["image"].tobytes(), r]
+        runs.append((env.scene_seed, trace, list(env.P)))
+    assert runs[0] == runs[1]
+
+
+def test_state_draws_detections_lowest_confidence_first() -> None:
+    view = np.zeros((84, 84, 3), dtype=np.uint8)
+    dets = Detections(np.array([[10.0, 10, 50, 50], [0, 0, 30, 30]]), np.array([0.9, 0.4]))
+    state = draw_state(view, np.array([60.0, 60, 80, 80]), dets, scale=84 / 128)
+    assert state[..., 3].max() == 255 and state[45, 45, 3] == 255
+    assert state[10, 10, 4] == round(0.9 * 255)  # overlap: the confident box is on top
+    assert state[2, 2, 4] == round(0.4 * 255)
+
+
+def test_bad_action_and_bad_config_are_rejected(env: OrbitEnv) -> None:
+    env.reset(seed=1, options={"scene_seed": 80})
+    with pytest.raises(ValueError, match="action"):
+        env.step(7)
+    with pytest.raises(ValueError, match="max_steps"):
+        EnvConfig(budget=50, max_steps=10)
