@@ -44,11 +44,13 @@ logger = logging.getLogger(__name__)
 class TrackerConfig:
     """Settings of :class:`Tracker`; the defaults suit 128 px views with 15-50 px subjects."""
 
-    detect_thresh: float = 0.2
-    """t_tr: KCF's peak-response threshold for failure. On synthetic 128 px scenes 0.05 kept
-    "tracking" a flat occluder of the subject's colour, while a subject that rotated 12 deg,
-    shrank 2 % and darkened 3 % per view was still followed at 0.4; 0.2 sits between, and above
-    the 0.1 that REFERENCE found to track a changing object and flag every occluded frame."""
+    detect_thresh: float = 0.3
+    """t_tr: KCF's peak-response threshold for failure. Measured on rendered orbits (12 scenes,
+    tracks started at every other view and followed view by view, 12 degrees apart): 0.2 keeps
+    a track for 3.9 views on average with 87% of its boxes at IoU > 0.5 with the truth, 0.3
+    for 2.3 views with 94% (1% below 0.3), 0.35 for 2.0 with 96%. A conservative threshold, as
+    the paper chose: a runaway track trains the detector on the wrong thing, while a lost track
+    only costs a request. On synthetic scenes 0.05 kept "tracking" a flat occluder."""
     interp_factor: float = 0.075
     """KCF's model learning rate per update (OpenCV's default): higher adapts faster to a
     changing view but drifts onto occluders sooner."""

@@ -1,0 +1,68 @@
+"""The learned curiosity agent behind the :class:`agent.policies.Policy` protocol.
+
+The Q-network is recurrent, so the policy keeps the LSTM state from step to step of an episode
+and clears it in :meth:`AgentPolicy.reset`: the zero state is also where every training
+sequence that starts at an episode's beginning starts, so acting and learning agree.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent.checkpoint import load_checkpoint, network_from_checkpoint
+from agent.dqn import N_ACTIONS, LSTMState, QNetwork
+
+Observation = dict[str, np.ndarray]
+
+
+def observation_tensors(observations: list[Observation]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Environment observations -> (image (N, 1, 84, 84, 5) uint8, position (N, 1, 1))."""
+    image = torch.from_numpy(np.stack([o["image"] for o in observations]))[:, None]
+    position = torch.from_numpy(
+        np.stack([np.asarray(o["position"], dtype=np.float32).reshape(1) for o in observations])
+    )[:, None]
+    return image, position
+
+
+class AgentPolicy:
+    """Greedy (or epsilon-greedy) actions of a trained Q-network, one episode at a time."""
+
+    name = "agent"
+
+    def __init__(self, network: QNetwork, epsilon: float = 0.0) -> None:
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        self.network = network.eval()
+        self.epsilon = epsilon
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, epsilon: float = 0.0) -> AgentPolicy:
+        """Load the network of a training checkpoint (weights_only; CheckpointError names a
+        malformed file)."""
+        state = load_checkpoint(Path(path))
+        return cls(network_from_checkpoint(state, Path(path)), epsilon=epsilon)
+
+    def reset(self, seed: int | None = None) -> None:
+        self._state: LSTMState | None = None
+        self._rng = np.random.default_rng(seed)
+
+    def q_values(self, observation: Observation) -> np.ndarray:
+        """Q values of the four actions here, advancing the LSTM state by one step."""
+        image, position = observation_tensors([observation])
+        with torch.no_grad():
+            q, self._state = self.network(image, position, self._state)
+        return q[0, 0].numpy()
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        q = self.q_values(observation)  # always: the LSTM must see every step
+        if self.epsilon and self._rng.random() < self.epsilon:
+            return int(self._rng.integers(N_ACTIONS))
+        return int(q.argmax())
+
+
+__all__ = ["AgentPolicy", "observation_tensors"]

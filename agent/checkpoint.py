@@ -1,0 +1,105 @@
+"""Checkpoints of the curiosity agent: written atomically, read without unpickling code.
+
+A checkpoint is a plain dict saved with ``torch.save`` and read with ``torch.load(...,
+weights_only=True)``, so it holds only tensors, dicts, lists, tuples, numbers, strings and
+None: a file from elsewhere can carry no code. Random-number states are stored as such values
+(numpy's as its state dict, Python's as a tuple, torch's as a uint8 tensor).
+
+Keys: ``format``, ``lstm_hidden`` and ``network`` (all a policy needs), plus for resuming
+training ``target``, ``optimizer``, ``counters``, ``rng``, ``config`` and ``replay_token``
+(which must match the replay file beside the checkpoint).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent.dqn import QNetwork
+
+FORMAT = "curiosity-dqn/1"
+POLICY_KEYS = ("format", "lstm_hidden", "network")
+TRAINING_KEYS = (*POLICY_KEYS, "target", "optimizer", "counters", "rng", "config", "replay_token")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message names the file."""
+
+
+def save_checkpoint(state: dict[str, Any], path: Path) -> None:
+    """``torch.save`` to a temporary file, then rename: a crash never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, require: tuple[str, ...] = POLICY_KEYS) -> dict[str, Any]:
+    """Read and check a checkpoint; raises CheckpointError naming ``path`` if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a bad file: name it, keep the cause
+        raise CheckpointError(f"{path}: not a readable curiosity checkpoint ({exc})") from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"{path}: not a curiosity checkpoint (format {found!r}, "
+                              f"expected {FORMAT!r})")
+    missing = [k for k in require if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {', '.join(missing)}")
+    if not isinstance(state["lstm_hidden"], int) or state["lstm_hidden"] < 1:
+        raise CheckpointError(f"{path}: bad lstm_hidden {state['lstm_hidden']!r}")
+    network = state["network"]
+    if not isinstance(network, dict) or not all(
+        isinstance(v, torch.Tensor) for v in network.values()
+    ):
+        raise CheckpointError(f"{path}: 'network' is not a dict of tensors")
+    return state
+
+
+def network_from_checkpoint(state: dict[str, Any], path: Path, key: str = "network") -> QNetwork:
+    """The Q-network stored under ``key``, in evaluation mode; CheckpointError if it does not
+    fit the architecture."""
+    net = QNetwork(lstm_hidden=state["lstm_hidden"])
+    try:
+        net.load_state_dict(state[key])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: {key!r} does not fit the Q-network ({exc})") from exc
+    return net.eval()
+
+
+# -- random-number states ------------------------------------------------------------------
+def rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
+    """Every random stream training draws from, as weights_only-loadable values."""
+    return {
+        "numpy": np_rng.bit_generator.state,
+        "python": random.getstate(),
+        "torch": torch.get_rng_state(),
+    }
+
+
+def restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
+    """Put every stream back where :func:`rng_state` found it."""
+    np_rng.bit_generator.state = state["numpy"]
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    torch.set_rng_state(state["torch"])
+
+
+__all__ = [
+    "FORMAT",
+    "CheckpointError",
+    "load_checkpoint",
+    "network_from_checkpoint",
+    "restore_rng",
+    "rng_state",
+    "save_checkpoint",
+]

@@ -1,0 +1,156 @@
+"""The curiosity agent's deep recurrent Q-network and the maths of learning it (paper, 4.3).
+
+The network is Hausknecht & Stone's DRQN with the paper's additions: the drone's position is
+concatenated to the convolutional features (Figure 3), and the head is dueling (Wang et al.).
+Learning is double Q (van Hasselt et al.) on sequences sampled from replay, with the loss only
+on the latter half of each sequence (Lample & Chaplot): the first half replays the agent's
+recent past through the LSTM so that its state is meaningful when the loss starts, because a
+sequence drawn from the middle of an episode begins from a zero state the agent never had.
+
+Shapes: B sequences of T steps; images (B, T, 84, 84, 5) uint8 as the environment emits them,
+positions (B, T, 1) float in [0, 1), Q values (B, T, 4).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F  # noqa: N812 (the conventional name)
+from torch import nn
+
+N_ACTIONS = 4
+IMAGE_SHAPE = (84, 84, 5)
+CONV_FEATURES = 512
+"""Channels of the last convolution, whose output is 1x1: the image's feature vector."""
+
+LSTMState = tuple[torch.Tensor, torch.Tensor]
+"""(h, c), each (1, B, lstm_hidden): PyTorch's layout for a one-layer LSTM."""
+
+
+class QNetwork(nn.Module):
+    """Conv features + position -> LSTM -> dueling Q values (see the module docstring)."""
+
+    def __init__(self, lstm_hidden: int = 256) -> None:
+        super().__init__()
+        self.lstm_hidden = lstm_hidden
+        # 84 -> 20 -> 9 -> 7 -> 1: the 7x7 last kernel sees the whole 7x7 map (paper, Fig. 3).
+        self.conv = nn.Sequential(
+            nn.Conv2d(IMAGE_SHAPE[2], 32, kernel_size=8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, kernel_size=4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, stride=1),
+            nn.ReLU(),
+            nn.Conv2d(64, CONV_FEATURES, kernel_size=7, stride=1),
+            nn.ReLU(),
+        )
+        self.lstm = nn.LSTM(CONV_FEATURES + 1, lstm_hidden, batch_first=True)
+        self.value = nn.Linear(lstm_hidden, 1)
+        self.advantage = nn.Linear(lstm_hidden, N_ACTIONS)
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        """(N, 84, 84, 5) uint8 -> (N, 512, 1, 1) float conv output."""
+        # HWC -> CHW as a view: the result is channels_last in memory, which oneDNN prefers.
+        x = image.permute(0, 3, 1, 2).float().div_(255.0)
+        return self.conv(x)
+
+    def forward(
+        self, image: torch.Tensor, position: torch.Tensor, state: LSTMState | None = None
+    ) -> tuple[torch.Tensor, LSTMState]:
+        """Q values of every step and the LSTM state after the last one.
+
+        ``image`` (B, T, 84, 84, 5) uint8, ``position`` (B, T, 1) float, ``state`` (h, c) each
+        (1, B, lstm_hidden) or None for zeros (an episode's start). Returns q (B, T, 4) and the
+        new state, which a caller acting step by step passes back in.
+        """
+        b, t = image.shape[:2]
+        feats = self.features(image.reshape(b * t, *image.shape[2:])).reshape(b, t, CONV_FEATURES)
+        x = torch.cat([feats, position.reshape(b, t, 1).to(feats.dtype)], dim=2)
+        out, new_state = self.lstm(x, state)
+        value, advantage = self.value(out), self.advantage(out)
+        # Removing the mean advantage makes V and A identifiable (Wang et al., Eq. 9).
+        q = value + advantage - advantage.mean(dim=2, keepdim=True)
+        return q, new_state
+
+
+def double_q_targets(
+    q_online_next: torch.Tensor,
+    q_target_next: torch.Tensor,
+    rewards: torch.Tensor,
+    dones: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """Double-Q targets r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a)).
+
+    The online network picks the next action and the target network values it, which removes
+    the max operator's upward bias. ``q_*_next`` (..., A); ``rewards`` and ``dones`` (...).
+    ``dones`` is termination only: a truncated episode still bootstraps. No gradient flows.
+    """
+    with torch.no_grad():
+        best = q_online_next.argmax(dim=-1, keepdim=True)
+        next_value = q_target_next.gather(-1, best).squeeze(-1)
+        return rewards + gamma * (1.0 - dones.to(rewards.dtype)) * next_value
+
+
+def latter_half_mask(seq_len: int, batch: int) -> torch.Tensor:
+    """(batch, seq_len) float mask: 0 on the first ``seq_len // 2`` steps (burn-in), 1 after."""
+    mask = torch.zeros(batch, seq_len)
+    mask[:, seq_len // 2 :] = 1.0
+    return mask
+
+
+def sequence_loss(
+    q: torch.Tensor,
+    actions: torch.Tensor,
+    targets: torch.Tensor,
+    valid: torch.Tensor,
+    exact_start: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Mean Huber loss of Q(s, a) against ``targets`` over the trained steps.
+
+    ``q`` (B, T, A) with gradient, ``actions`` (B, T) int, ``targets`` (B, T), ``valid`` (B, T)
+    (0 on padding past an episode's end). Trained steps are the latter half of each sequence,
+    and all steps of a sequence with ``exact_start`` (B,) true: one that begins at its episode's
+    first step starts from the true (zero) LSTM state and needs no burn-in; without this the
+    first ``T // 2`` steps of every episode, where the agent makes its first request, would
+    never be trained.
+    """
+    b, t = actions.shape
+    mask = latter_half_mask(t, b).to(q.device)
+    if exact_start is not None:
+        mask = torch.maximum(mask, exact_start.to(mask.dtype).reshape(b, 1).expand(b, t))
+    mask = mask * valid.to(mask.dtype)
+    q_taken = q.gather(2, actions.long().unsqueeze(2)).squeeze(2)
+    losses = F.smooth_l1_loss(q_taken, targets, reduction="none")
+    return (losses * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def td_loss(
+    online: QNetwork, target: QNetwork, batch: dict[str, torch.Tensor], gamma: float
+) -> torch.Tensor:
+    """The loss of one replay batch (see :class:`agent.replay.SequenceReplay.sample`).
+
+    Both networks run once over the T + 1 observations of each sequence from a zero state:
+    steps 0..T-1 give Q(s_t, a_t), steps 1..T give the next-state values, so the next state's
+    LSTM state is the one that followed the sequence's own past, as at acting time.
+    """
+    obs, pos = batch["obs"], batch["position"]
+    q_all, _ = online(obs, pos)
+    with torch.no_grad():
+        q_target_all, _ = target(obs, pos)
+    targets = double_q_targets(
+        q_all[:, 1:].detach(), q_target_all[:, 1:], batch["reward"], batch["done"], gamma
+    )
+    return sequence_loss(
+        q_all[:, :-1], batch["action"], targets, batch["valid"], batch.get("exact_start")
+    )
+
+
+__all__ = [
+    "IMAGE_SHAPE",
+    "N_ACTIONS",
+    "QNetwork",
+    "double_q_targets",
+    "latter_half_mask",
+    "sequence_loss",
+    "td_loss",
+]
