@@ -50,8 +50,9 @@ def load_checkpoint(path: Path, require: tuple[str, ...] = POLICY_KEYS) -> dict[
         raise CheckpointError(f"{path}: not a readable curiosity checkpoint ({exc})") from exc
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise CheckpointError(f"{path}: not a curiosity checkpoint (format {found!r}, "
-                              f"expected {FORMAT!r})")
+        raise CheckpointError(
+            f"{path}: not a curiosity checkpoint (format {found!r}, expected {FORMAT!r})"
+        )
     missing = [k for k in require if k not in state]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks {', '.join(missing)}")

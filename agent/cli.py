@@ -1,4 +1,5 @@
-"""Subcommands that join the simulator and the trainee: ``pretrain``, ``bench``, ``evaluate``."""
+"""Subcommands that join the simulator and the trainee: ``pretrain``, ``bench``, ``evaluate``,
+``train``."""
 
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--threads", type=_positive_int, default=2, help="torch threads")
     b.set_defaults(run=run_bench, subparser=b)
     register_evaluate(sub)
+    register_train(sub)
 
 
 def register_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -168,4 +170,91 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     paths = write_results(results, args.out)
     log.info("results in %s (%s)", args.out, ", ".join(p.name for p in paths))
     print(format_table(results), end="")
+    return 0
+
+
+# ``curiosity train`` options: (flag, TrainConfig field, type, default shown in --help, help).
+# Defaults are written out so that --help needs no torch import; tests/test_dqn.py checks them
+# against TrainConfig. Options are None unless given, so that a resumed run keeps its stored
+# configuration and changes only what is given again.
+TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
+    ("--episodes", "episodes", "positive", 2000, "training episodes in all"),
+    ("--seed", "seed", "non_negative", 0, "run seed (init, exploration, scenes)"),
+    ("--n-envs", "n_envs", "positive", 4, "environments stepped together"),
+    ("--budget", "budget", "positive", 100, "time budget T per episode"),
+    ("--w-p", "w_p", "float", 0.8, "learning-reward weight w_p"),
+    ("--lr", "lr", "float", 1e-4, "Adam learning rate"),
+    ("--batch", "batch", "positive", 16, "sequences per update"),
+    ("--seq-len", "seq_len", "positive", 16, "steps per sequence (first half: burn-in)"),
+    ("--replay-steps", "replay_steps", "positive", 30_000, "replay capacity (35 KB a step)"),
+    ("--learning-starts", "learning_starts", "non_negative", 2000, "transitions before updates"),
+    ("--train-every", "train_every", "positive", 8, "env steps per gradient update"),
+    ("--target-update-every", "target_update_every", "positive", 500, "updates per target copy"),
+    ("--epsilon-fraction", "epsilon_fraction", "float", 0.4, "episodes fraction of eps decay"),
+    ("--curriculum", "curriculum", "range", (10, 20), "obstacles at first and last episode"),
+    ("--eval-every", "eval_every", "non_negative", 100, "episodes between evaluations (0: off)"),
+    ("--eval-episodes", "eval_episodes", "positive", 5, "held-out episodes per evaluation"),
+    ("--checkpoint-every", "checkpoint_every", "positive", 20, "episodes between checkpoints"),
+    ("--threads", "threads", "positive", 2, "torch threads"),
+    ("--detector", "detector", "str", "fast", "trainee detector (fast, naive, ssd300)"),
+    ("--fixed-scene", "fixed_scene", "non_negative", None, "train on this one scene seed"),
+)
+
+
+def register_train(sub: argparse._SubParsersAction) -> None:
+    from sitl.cli import non_negative_int, parse_range
+
+    types = {"positive": _positive_int, "non_negative": non_negative_int, "float": float,
+             "range": parse_range, "str": str}  # fmt: skip
+    t = sub.add_parser(
+        "train",
+        help="train the curiosity agent (recurrent double dueling DQN)",
+        description="Train the curiosity agent on procedural scenes with a curriculum of "
+        "obstacles; writes train.csv, eval.csv, train.rrd (Rerun), checkpoint.pt and "
+        "replay.npz to --out. Ctrl-C stops with a checkpoint; --resume continues exactly, "
+        "with the stored configuration unless options are given again.",
+    )
+    t.add_argument("--out", type=Path, required=True, help="output directory")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    for flag, _field, kind, default, text in TRAIN_OPTIONS:
+        shown = "-".join(map(str, default)) if isinstance(default, tuple) else default
+        t.add_argument(flag, type=types[kind], default=None, help=f"{text} (default {shown})")
+    t.add_argument("--no-rerun", action="store_true", help="do not write train.rrd")
+    t.set_defaults(run=run_train, subparser=t)
+
+
+def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from dataclasses import fields
+
+    from agent.checkpoint import TRAINING_KEYS, CheckpointError, load_checkpoint
+    from agent.train import TrainConfig, train
+
+    given = {f: getattr(args, f) for _, f, *_ in TRAIN_OPTIONS if getattr(args, f) is not None}
+    if args.no_rerun:
+        given["rerun"] = False
+    ckpt = args.out / "checkpoint.pt"
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
+    stored: dict = {}
+    if args.resume:
+        try:
+            stored = load_checkpoint(ckpt, require=TRAINING_KEYS)["config"]
+        except CheckpointError as exc:
+            parser.error(f"--resume: {exc}")
+        known = {f.name for f in fields(TrainConfig)}
+        stored = {k: tuple(v) if isinstance(v, list) else v for k, v in stored.items()
+                  if k in known}  # fmt: skip
+    elif ckpt.exists():
+        parser.error(f"--out {args.out} holds a run: pass --resume, or choose another directory")
+    try:
+        config = TrainConfig(**{**stored, **given})
+    except ValueError as exc:
+        field = str(exc).split(" ", 1)[0]
+        flag = next((o[0] for o in TRAIN_OPTIONS if o[1] == field), "options")
+        parser.error(f"{flag}: {exc}")
+    try:
+        path = train(config, args.out, resume=args.resume)
+    except CheckpointError as exc:
+        parser.error(f"--resume: {exc}")
+    print(path)
     return 0

@@ -33,8 +33,9 @@ class SequenceReplay:
         self, capacity_steps: int = 30_000, seq_len: int = 16, obs_shape: tuple = IMAGE_SHAPE
     ) -> None:
         if seq_len < 2 or capacity_steps <= seq_len:
-            raise ValueError(f"need seq_len >= 2 and capacity > seq_len, got {seq_len}, "
-                             f"{capacity_steps}")
+            raise ValueError(
+                f"need seq_len >= 2 and capacity > seq_len, got {seq_len}, {capacity_steps}"
+            )
         self.capacity, self.seq_len, self.obs_shape = capacity_steps, seq_len, tuple(obs_shape)
         self.image = np.zeros((capacity_steps, *self.obs_shape), dtype=np.uint8)
         self.position = np.zeros(capacity_steps, dtype=np.float32)

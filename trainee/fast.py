@@ -65,8 +65,9 @@ class CenterNetConfig:
     (the naive reference: the whole network trained on images, nothing cached)."""
     weights: str = "builtin"
     """"builtin" (the pretrained weights shipped with the package), "random", or a file path."""
-    copies: int = 4
-    """Images per training event: the view itself plus ``copies - 1`` augmented copies."""
+    copies: int = 3
+    """Images per training event: the view itself plus ``copies - 1`` augmented copies. (On
+    five scenes, 3 and 4 reach the same AP after 30 orbit rounds, 0.82; 3 prepares faster.)"""
     steps_per_round: int = 2
     """Gradient steps per training round."""
     lr: float = 2e-3
@@ -247,7 +248,7 @@ class CenterNetDetector:
         items: list[View] = list(views)
         if not items:
             return []
-        with torch.no_grad():
+        with torch.inference_mode():
             heat, reg = self.head(self._view_features(items))
             decoded = decode(heat, reg, self.config.top_k, threshold)
         return [Detections(b, s) for b, s in decoded]

@@ -237,7 +237,10 @@ class SSDDetector:
         return image
 
     def _tensor(self, image: np.ndarray) -> Tensor:
-        chw = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
+        arr = np.ascontiguousarray(image)
+        if not arr.flags.writeable:  # torch refuses to wrap read-only memory (exploration spaces)
+            arr = arr.copy()
+        chw = torch.from_numpy(arr).permute(2, 0, 1)
         return chw.to(self.device, dtype=torch.float32).div_(255.0)
 
     def _target(self, box: np.ndarray | None) -> dict[str, Tensor]:

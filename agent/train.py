@@ -1,0 +1,374 @@
+"""Training the curiosity agent (paper, Section 5.2): recurrent double dueling DQN, CleanRL style.
+
+Read :func:`train` top to bottom: set up, then rounds of ``n_envs`` episodes. In a round every
+environment plays one episode; each step the agent picks all their actions in one batched
+forward pass, and every ``train_every`` environment steps it makes one gradient update on
+sequences from replay. When the round's episodes are over they enter the replay, are logged,
+and, on schedule, the agent is evaluated on held-out scenes and a checkpoint is written.
+
+Why rounds: an environment mid-episode (its trainee, its KCF tracker) cannot be saved, so a
+checkpoint is only taken where no episode is running. Finished environments wait for the
+round's last one, which costs little: all environments step in this one process anyway. The
+round's episodes enter the replay only at its end, so the replay is the same all round and a
+run interrupted mid-round resumes from the round's start exactly (the state at that start is
+kept in memory for this). Ctrl-C stops at the next step and writes that checkpoint; a second
+Ctrl-C aborts without saving.
+
+Seeds: training scene seeds lie in [1,000,000, 9,000,000), drawn per episode from the run seed
+and the episode index, away from ``curiosity evaluate``'s scenes (session seed s uses
+s * 1000 + i; session 0 is the test set) and from pretraining's (>= 10,000,000). The periodic
+evaluation is ``curiosity evaluate --seed 900`` (scenes 900,000 + i): held out from training,
+distinct from the test set.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from agent.agent_policy import observation_tensors
+from agent.checkpoint import TRAINING_KEYS, load_checkpoint, restore_rng, save_checkpoint
+from agent.dqn import N_ACTIONS, QNetwork, td_loss
+from agent.env import EnvConfig, OrbitEnv
+from agent.replay import SequenceReplay
+from agent.train_log import TrainLog
+from agent.training_support import (
+    SCENE_SEEDS,
+    Evaluator,
+    StopRequest,
+    checkpoint_state,
+    deterministic,
+    load_training_state,
+    to_tensors,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run; the defaults fit about three hours on two CPU cores."""
+
+    episodes: int = 2000
+    """Training episodes in all (the paper used more than 14,000 scenes)."""
+    seed: int = 0
+    """Run seed: network init, exploration, replay sampling and every episode's scene."""
+    n_envs: int = 4
+    """Environments stepped together in this process; their actions come from one forward."""
+    gamma: float = 0.99
+    lr: float = 1e-4
+    """Adam learning rate."""
+    batch: int = 16
+    """Sequences per gradient update."""
+    seq_len: int = 16
+    """Steps per sequence; the first half only warms up the LSTM state (burn-in)."""
+    lstm_hidden: int = 256
+    replay_steps: int = 30_000
+    """Replay capacity in steps (35 KB each: about 1 GB)."""
+    learning_starts: int = 2000
+    """Transitions in replay before the first update."""
+    train_every: int = 8
+    """Environment steps (over all environments) per gradient update."""
+    target_update_every: int = 500
+    """Gradient updates between copies of the online network into the target network."""
+    max_grad_norm: float = 10.0
+    """Gradients are clipped to this global norm (stability with a recurrent network)."""
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.1
+    epsilon_fraction: float = 0.4
+    """Epsilon falls linearly from start to end over this fraction of the episodes, then stays."""
+    curriculum: tuple[int, int] = (10, 20)
+    """Obstacle level at the first and the last episode, linear in between (paper: 10 -> 20)."""
+    curriculum_spread: int = 2
+    """Episode e draws n_obs uniformly from [level(e) - spread, level(e)] (at least 0): scenes
+    vary at each level, and the hardest scenes come only at the end."""
+    budget: int = 100
+    """Time budget T of each episode; the step cap is 4 T, as in evaluation."""
+    w_p: float = 0.8
+    """Weight of the learning reward against the asking penalty (paper: 0.8)."""
+    detector: str = "fast"
+    """Trainee detector (see EnvConfig)."""
+    fixed_scene: int | None = None
+    """Scene seed to train on in every episode, rendered once with ``curriculum[0]`` obstacles
+    (tests, debugging); None: a fresh scene each episode."""
+    eval_every: int = 100
+    """Episodes between evaluations on held-out scenes (0: never)."""
+    eval_episodes: int = 5
+    eval_seed: int = 900
+    """Evaluation session seed, as ``curiosity evaluate --seed``: scenes 1000 s + i."""
+    eval_n_obs: tuple[int, int] = (10, 15)
+    """Obstacles of the evaluation scenes (the paper's evaluation distribution)."""
+    checkpoint_every: int = 20
+    """Episodes between checkpoints (one is always written at the end)."""
+    threads: int = 2
+    """torch threads (the trainee and the agent share them)."""
+    rerun: bool = True
+    """Also log to a Rerun recording (train.rrd)."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "episodes",
+            "n_envs",
+            "batch",
+            "train_every",
+            "target_update_every",
+            "checkpoint_every",
+            "threads",
+            "eval_episodes",
+            "budget",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.seq_len < 2 or self.replay_steps < 4 * self.seq_len:
+            raise ValueError("need seq_len >= 2 and replay_steps >= 4 seq_len")
+        if not 0.0 <= self.epsilon_end <= self.epsilon_start <= 1.0:
+            raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
+        if not 0.0 < self.epsilon_fraction <= 1.0 or not 0.0 <= self.gamma <= 1.0:
+            raise ValueError("need 0 < epsilon_fraction <= 1 and 0 <= gamma <= 1")
+        if min(self.curriculum) < 0 or self.curriculum_spread < 0 or self.eval_every < 0:
+            raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
+        object.__setattr__(self, "curriculum", tuple(int(v) for v in self.curriculum))
+        object.__setattr__(self, "eval_n_obs", tuple(int(v) for v in self.eval_n_obs))
+
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(
+            budget=self.budget, max_steps=4 * self.budget, w_p=self.w_p, detector=self.detector
+        )
+
+
+# Fields that may change on resume: they do not change what is learned.
+RESUMABLE_CHANGES = frozenset(
+    {"episodes", "eval_every", "eval_episodes", "checkpoint_every", "rerun"}
+)
+
+
+def epsilon_at(config: TrainConfig, episode: int) -> float:
+    """Exploration rate of ``episode``: linear decay, then constant."""
+    frac = min(1.0, episode / max(1.0, config.epsilon_fraction * config.episodes))
+    return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
+
+
+def n_obs_at(config: TrainConfig, episode: int) -> tuple[int, int]:
+    """The curriculum: the obstacle range episode ``episode`` draws its scene from."""
+    lo, hi = config.curriculum
+    level = round(lo + (hi - lo) * episode / max(1, config.episodes - 1))
+    return max(0, level - config.curriculum_spread), level
+
+
+def episode_seeds(config: TrainConfig, episode: int) -> tuple[int, int]:
+    """(env reset seed, scene seed) of a training episode: a function of the run seed and the
+    episode alone, so that any round of any run (resumed or not) sees the same episodes."""
+    rng = np.random.default_rng([config.seed, episode])
+    return int(rng.integers(2**31 - 1)), int(rng.integers(*SCENE_SEEDS))
+
+
+def reset_arguments(
+    config: TrainConfig, episode: int, fixed_space: Any = None
+) -> tuple[int, dict[str, Any]]:
+    """``env.reset``'s seed and options for a training episode."""
+    reset_seed, scene_seed = episode_seeds(config, episode)
+    if fixed_space is not None:
+        return reset_seed, {"space": fixed_space, "scene_seed": config.fixed_scene}
+    return reset_seed, {"scene_seed": scene_seed, "n_obs": n_obs_at(config, episode)}
+
+
+def train(
+    config: TrainConfig,
+    out_dir: Path,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> Path:
+    """Train (or, with ``resume``, continue training) into ``out_dir``; returns the checkpoint.
+
+    ``stop_after``: stop (with a checkpoint) once this many episodes are done in all, as if
+    interrupted there: what a resume test and a time-boxed session need.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path, replay_path = out_dir / "checkpoint.pt", out_dir / "replay.npz"
+    if ckpt_path.exists() and not resume:
+        raise FileExistsError(f"{ckpt_path} exists: resume it or choose another output directory")
+    torch.set_num_threads(config.threads)
+    with deterministic(), StopRequest() as stop:
+        # -- setup ---------------------------------------------------------------------------
+        torch.manual_seed(config.seed)
+        rng = np.random.default_rng(config.seed)
+        q_net = QNetwork(config.lstm_hidden)
+        target = copy.deepcopy(q_net)
+        optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr)
+        replay = SequenceReplay(config.replay_steps, config.seq_len)
+        counters = {"episode": 0, "env_steps": 0, "updates": 0, "credit": 0}
+        recording_id = str(np.random.default_rng([config.seed, 2**20]).bytes(16).hex())
+        if resume:
+            state = load_checkpoint(ckpt_path, require=TRAINING_KEYS)
+            recording_id = load_training_state(
+                state,
+                ckpt_path,
+                replay_path,
+                config,
+                RESUMABLE_CHANGES,
+                q_net,
+                target,
+                optimizer,
+                replay,
+            )
+            counters.update(state["counters"])
+            restore_rng(state["rng"], rng)
+            log.info("resumed %s at episode %d", ckpt_path, counters["episode"])
+        train_log = TrainLog(
+            out_dir, recording_id, counters["episode"] if resume else None, rerun=config.rerun
+        )
+        envs = [OrbitEnv(config.env_config()) for _ in range(config.n_envs)]
+        evaluator: Evaluator | None = None
+        fixed_space = None
+        if config.fixed_scene is not None:
+            from sitl.scene import render_space
+
+            scene = replace(envs[0].config.scene, n_obs=(config.curriculum[0],) * 2)
+            fixed_space = render_space(scene, config.fixed_scene)
+        last = min(config.episodes, stop_after or config.episodes)
+        saved_token = state["replay_token"] if resume else None
+        replay_dirty = False  # the replay is ahead of the snapshot (between the two below)
+        bar = tqdm(
+            total=config.episodes,
+            initial=counters["episode"],
+            unit="episode",
+            desc="train",
+            disable=not progress,
+        )
+
+        def checkpoint(snap: dict[str, Any]) -> None:
+            nonlocal saved_token
+            if replay_dirty:
+                log.error("no checkpoint: the replay changed after the last consistent state")
+                return
+            if saved_token != snap["replay_token"]:  # the replay changes only between rounds
+                replay.save(replay_path, {"token": np.array(snap["replay_token"])})
+                saved_token = snap["replay_token"]
+            save_checkpoint(snap, ckpt_path)
+            log.debug("checkpoint at episode %d", snap["counters"]["episode"])
+
+        def update() -> float:
+            batch = to_tensors(replay.sample(config.batch, rng))
+            loss = td_loss(q_net, target, batch, config.gamma)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(q_net.parameters(), config.max_grad_norm)
+            optimizer.step()
+            counters["updates"] += 1
+            if counters["updates"] % config.target_update_every == 0:
+                target.load_state_dict(q_net.state_dict())
+            return float(loss.detach())
+
+        snapshot = checkpoint_state(q_net, target, optimizer, counters, rng, config, recording_id)
+        if not resume:
+            checkpoint(snapshot)
+        try:
+            while counters["episode"] < last and not stop.requested:
+                # -- one round: n_envs episodes side by side ---------------------------------
+                first = counters["episode"]
+                ids = list(range(first, min(first + config.n_envs, config.episodes)))
+                round_start = time.perf_counter()
+                obs, staged, results = [], [[] for _ in ids], [None] * len(ids)
+                for j, e in enumerate(ids):
+                    reset_seed, options = reset_arguments(config, e, fixed_space)
+                    obs.append(envs[j].reset(seed=reset_seed, options=options)[0])
+                returns, lstm_state, losses = [0.0] * len(ids), None, []
+                while any(r is None for r in results):
+                    if stop.requested:
+                        raise KeyboardInterrupt
+                    with torch.no_grad():
+                        q, lstm_state = q_net(*observation_tensors(obs), lstm_state)
+                    greedy = q[:, 0].argmax(dim=1).tolist()
+                    for j, e in enumerate(ids):
+                        if results[j] is not None:
+                            continue  # this episode is over: it waits for the round's end
+                        explore = rng.random() < epsilon_at(config, e)
+                        action = int(rng.integers(N_ACTIONS)) if explore else greedy[j]
+                        next_obs, r, terminated, truncated, info = envs[j].step(action)
+                        staged[j].append((obs[j], action, r, terminated))
+                        obs[j], returns[j] = next_obs, returns[j] + r
+                        counters["env_steps"] += 1
+                        counters["credit"] += 1
+                        if terminated or truncated:
+                            staged[j].append(next_obs)
+                            results[j] = {
+                                "return": returns[j],
+                                "P_T": info["P"],
+                                "P_0": envs[j].P[0],
+                                "sum_u": info["sum_u"],
+                                "steps": info["steps"],
+                                "timed": info["time"],
+                                "truncated": int(truncated),
+                                "scene_seed": info["scene_seed"],
+                            }
+                    if replay.transitions < config.learning_starts:
+                        counters["credit"] = 0  # no backlog of updates before learning starts
+                    while counters["credit"] >= config.train_every:
+                        counters["credit"] -= config.train_every
+                        losses.append(update())
+
+                # -- the round is over: replay, logs, evaluation, checkpoint ------------------
+                replay_dirty = True
+                for j, e in enumerate(ids):
+                    *transitions, final = staged[j]
+                    for o, a, r, d in transitions:
+                        replay.add(o, a, r, d, episode_id=e)
+                    replay.add_final(final, episode_id=e)
+                counters["episode"] += len(ids)
+                elapsed = time.perf_counter() - round_start
+                round_steps = sum(res["steps"] for res in results)
+                for j, e in enumerate(ids):
+                    lo, hi = n_obs_at(config, e)
+                    train_log.episode(
+                        {
+                            **results[j],
+                            "episode": e,
+                            "epsilon": epsilon_at(config, e),
+                            "loss": float(np.mean(losses)) if losses else float("nan"),
+                            "n_obs_lo": lo,
+                            "n_obs_hi": hi,
+                            "updates": counters["updates"],
+                            "env_steps": counters["env_steps"],
+                            "steps_per_s": round_steps / elapsed,
+                        }
+                    )
+                bar.update(len(ids))
+                bar.set_postfix(
+                    ret=f"{np.mean([r['return'] for r in results]):.2f}",
+                    eps=f"{epsilon_at(config, ids[-1]):.2f}",
+                    sps=f"{round_steps / elapsed:.1f}",
+                )
+                done = counters["episode"]
+                if config.eval_every and done // config.eval_every > first // config.eval_every:
+                    evaluator = evaluator or Evaluator(config)
+                    train_log.evaluation({"episode": done, **evaluator(q_net)})
+                snapshot = checkpoint_state(
+                    q_net, target, optimizer, counters, rng, config, recording_id
+                )
+                replay_dirty = False
+                if done // config.checkpoint_every > first // config.checkpoint_every:
+                    checkpoint(snapshot)
+        except KeyboardInterrupt:
+            log.warning(
+                "interrupted: the checkpoint holds episode %d; resume to redo the rest",
+                snapshot["counters"]["episode"],
+            )
+        finally:
+            checkpoint(snapshot)
+            train_log.close()
+            bar.close()
+    log.info("trained %d episodes; checkpoint %s", snapshot["counters"]["episode"], ckpt_path)
+    return ckpt_path
+
+
+__all__ = ["TrainConfig", "episode_seeds", "epsilon_at", "n_obs_at", "reset_arguments", "train"]
