@@ -111,12 +111,44 @@ def bench_trainee(config: BenchConfig) -> dict:
     for name in config.detectors:
         repeats = max(3, config.repeats // 5) if name == "ssd300" else config.repeats
         results["detectors"][name] = bench_detector(name, views, boxes, repeats)
-    dets = results["detectors"]
-    if "fast" in dets and "naive" in dets:
-        results["fast_over_naive_step"] = round(
-            dets["fast"]["step_ms"] / dets["naive"]["step_ms"], 4
-        )
-        results["naive_over_fast_step"] = round(
-            dets["naive"]["step_ms"] / dets["fast"]["step_ms"], 2
-        )
+    if "fast" in config.detectors and "naive" in config.detectors:
+        results.update(paired_step_ratio(views, boxes, config.repeats))
     return results
+
+
+def paired_step_ratio(views: np.ndarray, boxes: np.ndarray, repeats: int, block: int = 4) -> dict:
+    """fast / naive cost of an agent-training step, from interleaved blocks of measurements.
+
+    This machine's speed drifts by tens of percent within a minute, so timing one detector and
+    then the other moved the ratio from 7x to 12x between runs. Here each repetition times
+    ``block`` steps (round + AP) of one detector, then of the other, and the ratio is the median
+    of the per-block ratios. Blocks rather than single steps, because the first fast step after
+    a naive one runs with caches the naive network has flushed, which never happens in agent
+    training, where only the fast detector runs.
+    """
+    steps = {}
+    for name in ("fast", "naive"):
+        detector = make_detector(name)
+        detector.reset(seed=0)
+        start = time.perf_counter()
+        detector.prepare(views)
+        steps[name] = (detector, 1000.0 * (time.perf_counter() - start) / EPISODE_STEPS)
+    labelled = np.flatnonzero(~np.isnan(boxes[:, 0]))
+    ratios, fast_ms = [], []
+    for r in range(repeats + 1):
+        per_step = {}
+        for name, (detector, prepare_share) in steps.items():
+            start = time.perf_counter()
+            for k in range(block):
+                v = int(labelled[(r * block + k) % len(labelled)])
+                detector.training_round(v, boxes[v])
+                average_precision(detector.detect(range(len(views))), boxes)
+            per_step[name] = 1000.0 * (time.perf_counter() - start) / block + prepare_share
+        if r:  # the first block warms up
+            ratios.append(per_step["fast"] / per_step["naive"])
+            fast_ms.append(per_step["fast"])
+    return {
+        "paired_fast_step_ms": round(statistics.median(fast_ms), 3),
+        "fast_over_naive_step": round(statistics.median(ratios), 4),
+        "naive_over_fast_step": round(1.0 / statistics.median(ratios), 2),
+    }

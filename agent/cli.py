@@ -8,17 +8,9 @@ import json
 import logging
 from pathlib import Path
 
+from sitl.cli import non_negative_int, parse_range, positive_int
+
 log = logging.getLogger(__name__)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,9 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "objectness detector: the base model (P_0) every episode starts from.",
     )
     p.add_argument(
-        "--scenes", type=_positive_int, default=60, help="scenes to render (30 views each)"
+        "--scenes", type=positive_int, default=60, help="scenes to render (30 views each)"
     )
-    p.add_argument("--steps", type=_positive_int, default=3000, help="gradient steps")
+    p.add_argument("--steps", type=positive_int, default=3000, help="gradient steps")
     p.add_argument("--seed", type=int, default=0, help="seed of scenes, sampling and init")
     p.add_argument(
         "--out",
@@ -52,16 +44,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="fast,naive,ssd300",
         help="comma-separated detectors (fast, naive, ssd300)",
     )
-    b.add_argument("--repeats", type=_positive_int, default=30, help="timed repetitions")
+    b.add_argument("--repeats", type=positive_int, default=30, help="timed repetitions")
     b.add_argument("--seed", type=int, default=0, help="scene seed")
-    b.add_argument("--threads", type=_positive_int, default=2, help="torch threads")
+    b.add_argument("--threads", type=positive_int, default=2, help="torch threads")
     b.set_defaults(run=run_bench, subparser=b)
     register_evaluate(sub)
     register_train(sub)
 
 
 def register_evaluate(sub: argparse._SubParsersAction) -> None:
-    from sitl.cli import non_negative_int, parse_range
 
     # Defaults come from here rather than EvalConfig so --help stays free of torch imports.
     baselines = "random,orbit,jump7,jump10,hist0.2,hist0.7,uncertainty,oracle"
@@ -73,9 +64,9 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
         "table.md and plots of AP, interactions and ITB per time step.",
     )
     e.add_argument("--strategies", default=baselines, help=f"comma-separated (default {baselines})")
-    e.add_argument("--episodes", type=_positive_int, default=15, help="simulated episodes")
+    e.add_argument("--episodes", type=positive_int, default=15, help="simulated episodes")
     e.add_argument("--seed", type=non_negative_int, default=0, help="session seed")
-    e.add_argument("--budget", type=_positive_int, default=100, help="time budget T")
+    e.add_argument("--budget", type=positive_int, default=100, help="time budget T")
     e.add_argument(
         "--n-obs", type=parse_range, default=(10, 15), metavar="N|A-B", help="obstacles (10-15)"
     )
@@ -85,9 +76,9 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--scenes", nargs="+", type=Path, default=(), metavar="DIR", help="recorded scene dirs"
     )
-    e.add_argument("--starts", type=_positive_int, default=5, help="start views per scene")
-    e.add_argument("--max-steps", type=_positive_int, default=None, help="step cap (4 T)")
-    e.add_argument("--workers", type=_positive_int, default=1, help="worker processes")
+    e.add_argument("--starts", type=positive_int, default=5, help="start views per scene")
+    e.add_argument("--max-steps", type=positive_int, default=None, help="step cap (4 T)")
+    e.add_argument("--workers", type=positive_int, default=1, help="worker processes")
     e.add_argument("--out", type=Path, required=True, help="output directory")
     e.set_defaults(run=run_evaluate, subparser=e)
 
@@ -194,7 +185,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--curriculum", "curriculum", "range", (10, 20), "obstacles at first and last episode"),
     ("--eval-every", "eval_every", "non_negative", 100, "episodes between evaluations (0: off)"),
     ("--eval-episodes", "eval_episodes", "positive", 5, "held-out episodes per evaluation"),
-    ("--checkpoint-every", "checkpoint_every", "positive", 20, "episodes between checkpoints"),
+    ("--checkpoint-every", "checkpoint_every", "positive", 50, "episodes between checkpoints"),
     ("--threads", "threads", "positive", 2, "torch threads"),
     ("--detector", "detector", "str", "fast", "trainee detector (fast, naive, ssd300)"),
     ("--fixed-scene", "fixed_scene", "non_negative", None, "train on this one scene seed"),
@@ -202,9 +193,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
 
 
 def register_train(sub: argparse._SubParsersAction) -> None:
-    from sitl.cli import non_negative_int, parse_range
-
-    types = {"positive": _positive_int, "non_negative": non_negative_int, "float": float,
+    types = {"positive": positive_int, "non_negative": non_negative_int, "float": float,
              "range": parse_range, "str": str}  # fmt: skip
     t = sub.add_parser(
         "train",

@@ -15,7 +15,6 @@ determines its episode, which is what lets ``workers > 1`` give results identica
 from __future__ import annotations
 
 import concurrent.futures
-import inspect
 import logging
 import multiprocessing
 from dataclasses import asdict, dataclass, field
@@ -164,12 +163,11 @@ def plan_episodes(config: EvalConfig, n_views: int | None = None) -> list[PlanIt
 
 
 def check_strategies(strategies: tuple[str, ...], checkpoint: str | None) -> None:
-    """Raise ValueError naming the first strategy that cannot be built."""
+    """Raise ValueError naming the first strategy that cannot be built (the agent's checkpoint
+    is loaded here, so a bad file fails before any episode runs)."""
     for name in strategies:
-        if name == AGENT:
-            _agent_factory(checkpoint)
-        elif name != "oracle":  # the oracle needs an env; its name alone is valid
-            make_policy(name)
+        if name != "oracle":  # the oracle needs an env; its name alone is valid
+            make_policy(name, checkpoint=checkpoint)
 
 
 def check_scenes(scenes: tuple[str, ...], n_views: int) -> dict[str, Any]:
@@ -185,22 +183,9 @@ def check_scenes(scenes: tuple[str, ...], n_views: int) -> dict[str, Any]:
     return spaces
 
 
-def _agent_factory(checkpoint: str | None) -> Any:
-    if checkpoint is None:
-        raise ValueError("strategy 'agent' needs a checkpoint (--checkpoint PATH)")
-    if "checkpoint" not in inspect.signature(make_policy).parameters:
-        raise ValueError(
-            "strategy 'agent' is not available yet: agent.policies.make_policy has no "
-            "'checkpoint' parameter to load the learned agent with"
-        )
-    return make_policy
-
-
 def build_policy(name: str, env: OrbitEnv, checkpoint: str | None = None) -> Policy:
     """A fresh policy for one episode; ``"agent"`` loads the learned agent from ``checkpoint``."""
-    if name == AGENT:
-        return _agent_factory(checkpoint)(name, env, checkpoint=checkpoint)
-    return make_policy(name, env)
+    return make_policy(name, env, checkpoint=checkpoint)
 
 
 def run_episode(

@@ -21,7 +21,9 @@ Two stronger references the paper did not have:
 
 from __future__ import annotations
 
+import functools
 import re
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import cv2
@@ -229,8 +231,29 @@ class OraclePolicy:
 BASELINES = ("random", "orbit", "jump7", "jump10", "hist0.2", "hist0.7", "uncertainty", "oracle")
 
 
-def make_policy(name: str, env: OrbitEnv | None = None) -> Policy:
-    """A policy by strategy name: random, orbit, jumpN, histT, uncertainty, oracle."""
+DEFAULT_AGENT = Path(__file__).parent / "weights" / "agent.pt"
+"""The trained curiosity agent shipped with the package (``curiosity train`` makes one)."""
+
+
+@functools.lru_cache(maxsize=4)
+def _agent_network(path: str) -> Any:
+    """The agent's Q-network, loaded once per file however many episodes use it."""
+    from agent.agent_policy import AgentPolicy
+
+    return AgentPolicy.from_checkpoint(path).network
+
+
+def make_policy(name: str, env: OrbitEnv | None = None, checkpoint: str | None = None) -> Policy:
+    """A policy by strategy name: random, orbit, jumpN, histT, uncertainty, oracle or agent
+    (the learned agent, from ``checkpoint`` or the shipped weights)."""
+    if name == "agent":
+        from agent.agent_policy import AgentPolicy
+
+        path = Path(checkpoint) if checkpoint else DEFAULT_AGENT
+        if not path.is_file():
+            hint = "" if checkpoint else " (no trained agent ships yet: pass --checkpoint)"
+            raise ValueError(f"agent checkpoint {path} not found{hint}")
+        return AgentPolicy(_agent_network(str(path.resolve())))
     if name == "random":
         return RandomPolicy()
     if name == "orbit":

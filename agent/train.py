@@ -12,7 +12,7 @@ round's last one, which costs little: all environments step in this one process 
 round's episodes enter the replay only at its end, so the replay is the same all round and a
 run interrupted mid-round resumes from the round's start exactly (the state at that start is
 kept in memory for this). Ctrl-C stops at the next step and writes that checkpoint; a second
-Ctrl-C aborts without saving.
+Ctrl-C stops at once, and still writes it unless the replay was half updated.
 
 Seeds: training scene seeds lie in [1,000,000, 9,000,000), drawn per episode from the run seed
 and the episode index, away from ``curiosity evaluate``'s scenes (session seed s uses
@@ -106,8 +106,9 @@ class TrainConfig:
     """Evaluation session seed, as ``curiosity evaluate --seed``: scenes 1000 s + i."""
     eval_n_obs: tuple[int, int] = (10, 15)
     """Obstacles of the evaluation scenes (the paper's evaluation distribution)."""
-    checkpoint_every: int = 20
-    """Episodes between checkpoints (one is always written at the end)."""
+    checkpoint_every: int = 50
+    """Episodes between checkpoints (one is always written at the end, and on Ctrl-C); each
+    rewrites the replay file too (about 1 GB when full)."""
     threads: int = 2
     """torch threads (the trainee and the agent share them)."""
     rerun: bool = True
@@ -197,8 +198,7 @@ def train(
     ckpt_path, replay_path = out_dir / "checkpoint.pt", out_dir / "replay.npz"
     if ckpt_path.exists() and not resume:
         raise FileExistsError(f"{ckpt_path} exists: resume it or choose another output directory")
-    torch.set_num_threads(config.threads)
-    with deterministic(), StopRequest() as stop:
+    with deterministic(config.threads), StopRequest() as stop:
         # -- setup ---------------------------------------------------------------------------
         torch.manual_seed(config.seed)
         rng = np.random.default_rng(config.seed)

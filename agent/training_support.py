@@ -32,21 +32,25 @@ SCENE_SEEDS = (1_000_000, 9_000_000)
 
 
 @contextlib.contextmanager
-def deterministic() -> Iterator[None]:
-    """Deterministic torch kernels for the duration (resume must reproduce a run bit for bit);
-    the previous setting comes back afterwards, so callers in the same process are unaffected."""
-    previous = torch.are_deterministic_algorithms_enabled()
+def deterministic(threads: int) -> Iterator[None]:
+    """Deterministic torch kernels on ``threads`` threads for the duration (resume must
+    reproduce a run bit for bit); the previous settings come back afterwards, so the rest of
+    the process is unaffected."""
+    previous = torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()
     torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(threads)
     try:
         yield
     finally:
-        torch.use_deterministic_algorithms(previous)
+        torch.use_deterministic_algorithms(previous[0])
+        torch.set_num_threads(previous[1])
 
 
 class StopRequest:
     """SIGINT handling while training: the first Ctrl-C asks the loop to stop at the next step
-    (it then writes a consistent checkpoint); a second one aborts at once. Outside the main
-    thread signals cannot be caught, and Ctrl-C raises KeyboardInterrupt as usual."""
+    (it then writes a consistent checkpoint), so no update or environment step is cut in half;
+    a second one raises KeyboardInterrupt at once. Outside the main thread signals cannot be
+    caught, and Ctrl-C raises KeyboardInterrupt as usual (training handles both)."""
 
     def __init__(self) -> None:
         self.requested = False
@@ -56,7 +60,7 @@ class StopRequest:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        log.warning("Ctrl-C: stopping at the next step (press again to abort without saving)")
+        log.warning("Ctrl-C: stopping at the next step (press again to stop at once)")
 
     def __enter__(self) -> StopRequest:
         if threading.current_thread() is threading.main_thread():

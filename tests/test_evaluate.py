@@ -167,7 +167,7 @@ def test_workers_give_the_same_results() -> None:
     ("args", "message"),
     [
         (["--strategies", "orbit,dragon"], "--strategies: unknown strategy 'dragon'"),
-        (["--strategies", "agent"], "needs a checkpoint"),
+        (["--strategies", "agent", "--checkpoint", "missing.pt"], "missing.pt not found"),
         (["--budget", "0"], "--budget: expected a positive integer"),
         (["--episodes", "0"], "--episodes: expected a positive integer"),
         (["--n-obs", "9-3"], "--n-obs"),
@@ -187,18 +187,25 @@ def test_bad_input_exits_2_naming_the_argument(
     assert message in capsys.readouterr().err
 
 
-def test_agent_strategy_names_the_missing_piece(
+def test_agent_strategy_with_a_malformed_checkpoint_names_the_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import inspect
-
-    from agent.policies import make_policy
-
-    if "checkpoint" in inspect.signature(make_policy).parameters:
-        pytest.skip("policies.make_policy supports the learned agent now")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
     with pytest.raises(SystemExit) as exc:
-        main(["evaluate", "--strategies", "agent", "--checkpoint", "a.pt", "--out", str(tmp_path)])
-    assert exc.value.code == 2 and "make_policy has no 'checkpoint'" in capsys.readouterr().err
+        main(
+            [
+                "evaluate",
+                "--strategies",
+                "agent",
+                "--checkpoint",
+                str(bad),
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+    assert exc.value.code == 2 and "bad.pt" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_command_runs_recorded_scenes_from_evenly_spaced_starts(

@@ -20,7 +20,7 @@ STRIDE = 8
 """Input pixels per feature cell."""
 FEATURES = 64
 """Channels of the backbone's output."""
-HEAD_HIDDEN = 32
+HEAD_HIDDEN = 16
 """Hidden width of each output branch of the head; online cost is linear in it."""
 PRIOR = 0.1
 """Initial heatmap probability, as in CenterNet's bias initialisation."""

@@ -51,6 +51,7 @@ from trainee.centernet import (
     to_tensor,
 )
 from trainee.detector import Detections, View
+from trainee.head_grad import loss_and_grads
 from trainee.weights import load_centernet
 
 log = logging.getLogger(__name__)
@@ -65,9 +66,10 @@ class CenterNetConfig:
     (the naive reference: the whole network trained on images, nothing cached)."""
     weights: str = "builtin"
     """"builtin" (the pretrained weights shipped with the package), "random", or a file path."""
-    copies: int = 3
+    copies: int = 2
     """Images per training event: the view itself plus ``copies - 1`` augmented copies. (On
-    five scenes, 3 and 4 reach the same AP after 30 orbit rounds, 0.82; 3 prepares faster.)"""
+    five scenes and 100 orbit rounds, 2, 3 and 4 copies reach the same AP after 30 rounds,
+    0.82, and 0.92-0.94 after 100; each copy adds a third to ``prepare``.)"""
     steps_per_round: int = 2
     """Gradient steps per training round."""
     lr: float = 2e-3
@@ -135,8 +137,9 @@ class CenterNetDetector:
         self.backbone.train(False)
         for p in self.backbone.parameters():
             p.requires_grad_(not self.cached)
-        # foreach: one fused update for all head tensors instead of a Python loop over them.
-        self._optimizer = torch.optim.Adam(self.parameters(), lr=self.config.lr, foreach=True)
+        # fused: one kernel updates every tensor; on these tiny heads Adam's per-tensor Python
+        # overhead was otherwise a sixth of a training round.
+        self._optimizer = torch.optim.Adam(self.parameters(), lr=self.config.lr, fused=True)
         self._replay: deque[_Event] = deque(maxlen=max(self.config.replay_size, 1))
         self._seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
         self._rng = np.random.default_rng(self._seed)
@@ -188,7 +191,7 @@ class CenterNetDetector:
         with torch.no_grad():
             feats = channels_last(self.backbone(to_tensor(images.reshape(n * k, *views.shape[1:]))))
         self._copy_features = feats.view(n, k, *feats.shape[1:])
-        self._features = self._copy_features[:, 0]
+        self._features = self._copy_features[:, 0].contiguous()
         self._matrices = matrices
 
     def _event(self, view: View, box: np.ndarray | None) -> _Event:
@@ -233,13 +236,15 @@ class CenterNetDetector:
         )
         losses = []
         for _ in range(self.config.steps_per_round):
-            feats = inputs if self.cached else channels_last(self.backbone(inputs))
-            heat, reg = self.head(feats)
-            loss = focal_loss(heat, heat_t) + box_loss(reg, reg_t, mask_t)
-            self._optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            if self.cached:  # the head alone: closed-form gradients, no autograd graph
+                losses.append(loss_and_grads(self.head, inputs, heat_t, reg_t, mask_t))
+            else:
+                heat, reg = self.head(channels_last(self.backbone(inputs)))
+                loss = focal_loss(heat, heat_t) + box_loss(reg, reg_t, mask_t)
+                self._optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                losses.append(float(loss.detach()))
             self._optimizer.step()
-            losses.append(float(loss.detach()))
         return float(np.mean(losses))
 
     def detect(
@@ -261,6 +266,8 @@ class CenterNetDetector:
                 self._prepared(i)
             if self.cached:
                 assert self._features is not None
+                if idx == list(range(len(self._features))):  # AP over the space: no gather
+                    return self._features
                 return self._features[idx]
             assert self._views is not None
             return channels_last(self.backbone(to_tensor(self._views[idx])))

@@ -1,0 +1,309 @@
+"""The curiosity agent's DQN: network shapes, learning maths, replay, checkpoints, training."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agent.agent_policy import AgentPolicy
+from agent.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    network_from_checkpoint,
+    save_checkpoint,
+)
+from agent.dqn import QNetwork, double_q_targets, latter_half_mask, sequence_loss, td_loss
+from agent.env import OrbitEnv
+from agent.policies import make_policy
+from agent.replay import SequenceReplay
+from agent.train import TrainConfig, train
+from agent.training_support import checkpoint_state, to_tensors
+from curiosity_cli import main
+from sitl.scene import render_space
+from sitl.world import SceneConfig
+
+
+@pytest.fixture(scope="module")
+def net() -> QNetwork:
+    torch.manual_seed(0)
+    return QNetwork(lstm_hidden=32).eval()
+
+
+def images(b: int, t: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    image = torch.randint(0, 256, (b, t, 84, 84, 5), dtype=torch.uint8, generator=g)
+    return image, torch.rand(b, t, 1, generator=g)
+
+
+# -- the network ----------------------------------------------------------------------------
+def test_shapes(net: QNetwork) -> None:
+    image, position = images(2, 3)
+    assert net.features(image[:, 0]).shape == (2, 512, 1, 1)
+    with torch.no_grad():
+        q, (h, c) = net(image, position)
+    assert q.shape == (2, 3, 4) and h.shape == c.shape == (1, 2, 32)
+
+
+def test_stepping_with_the_state_equals_the_whole_sequence(net: QNetwork) -> None:
+    # What the policy does step by step is what training computes on a sequence.
+    image, position = images(2, 4)
+    with torch.no_grad():
+        whole, _ = net(image, position)
+        state, steps = None, []
+        for k in range(4):
+            q, state = net(image[:, k : k + 1], position[:, k : k + 1], state)
+            steps.append(q)
+    torch.testing.assert_close(torch.cat(steps, dim=1), whole, rtol=1e-5, atol=1e-5)
+
+
+def test_dueling_head_removes_the_mean_advantage(net: QNetwork) -> None:
+    image, position = images(2, 3, seed=1)
+    with torch.no_grad():
+        q, _ = net(image, position)
+        feats = net.features(image.reshape(6, 84, 84, 5)).reshape(2, 3, 512)
+        out, _ = net.lstm(torch.cat([feats, position], dim=2))
+        value, advantage = net.value(out), net.advantage(out)
+    torch.testing.assert_close(q.mean(dim=2, keepdim=True), value, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(q - value, advantage - advantage.mean(2, keepdim=True))
+
+
+# -- learning maths -----------------------------------------------------------------------------
+def test_latter_half_mask() -> None:
+    assert latter_half_mask(4, 2).tolist() == [[0, 0, 1, 1]] * 2
+    assert latter_half_mask(5, 1).tolist() == [[0, 0, 1, 1, 1]]
+
+
+def test_double_q_targets_by_hand() -> None:
+    online = torch.tensor([[1.0, 5.0, 2.0], [3.0, 0.0, 1.0]])  # argmax: 1, 0
+    target = torch.tensor([[10.0, 20.0, 30.0], [40.0, 50.0, 60.0]])  # values 20 (not 30), 40
+    out = double_q_targets(online, target, torch.tensor([1.0, 2.0]), torch.tensor([0.0, 1.0]), 0.5)
+    assert out.tolist() == [1.0 + 0.5 * 20.0, 2.0]  # the second terminated: no bootstrap
+
+
+def test_sequence_loss_masks_burn_in_and_padding() -> None:
+    q = torch.zeros(2, 4, 2, requires_grad=True)
+    actions = torch.zeros(2, 4, dtype=torch.long)
+    targets = torch.tensor([[9.0, 9.0, 0.5, 3.0], [9.0, 9.0, 2.0, 9.0]])
+    valid = torch.tensor([[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 0.0]])
+    # Trained: (0, 2) 0.5 -> 0.125, (0, 3) 3 -> 2.5, (1, 2) 2 -> 1.5; mean 4.125 / 3.
+    loss = sequence_loss(q, actions, targets, valid)
+    assert loss.item() == pytest.approx(4.125 / 3)
+    loss.backward()
+    assert q.grad[:, :2].abs().sum() == 0 and q.grad[1, 3].abs().sum() == 0
+    # A sequence starting at its episode's start is trained on every valid step.
+    exact = sequence_loss(q, actions, targets, valid, torch.tensor([False, True]))
+    assert exact.item() == pytest.approx((0.125 + 2.5 + 8.5 + 8.5 + 1.5) / 5)
+
+
+# -- replay ----------------------------------------------------------------------------------
+def obs_of(episode: int, step: int) -> dict[str, np.ndarray]:
+    """An observation that says which episode and step it is."""
+    image = np.zeros((84, 84, 5), dtype=np.uint8)
+    image[0, 0, :2] = (episode + 1, step)
+    return {"image": image, "position": np.array([step / 100], dtype=np.float32)}
+
+
+def fill(replay: SequenceReplay, lengths: list[int], first_id: int = 0) -> None:
+    for e, n in enumerate(lengths, start=first_id):
+        for t in range(n):
+            replay.add(obs_of(e, t), t % 4, float(e * 100 + t), t == n - 1, episode_id=e)
+        replay.add_final(obs_of(e, n), episode_id=e)
+
+
+@pytest.mark.parametrize("capacity", [200, 37])  # 37: the ring has wrapped
+def test_sampled_sequences_stay_in_their_episode(capacity: int) -> None:
+    replay = SequenceReplay(capacity, seq_len=6)
+    fill(replay, [3, 9, 1, 14, 5, 7, 2, 11])
+    batch = replay.sample(256, np.random.default_rng(0))
+    assert batch["obs"].shape == (256, 7, 84, 84, 5) and batch["valid"].shape == (256, 6)
+    for b in range(256):
+        ep0, step0 = batch["obs"][b, 0, 0, 0, :2].astype(int)
+        assert bool(batch["exact_start"][b]) == (step0 == 0)
+        n_valid = int(batch["valid"][b].sum())
+        assert batch["valid"][b, :n_valid].all()  # valid steps come first, padding after
+        for k in range(n_valid + 1):  # each valid step and its next observation
+            assert tuple(batch["obs"][b, k, 0, 0, :2]) == (ep0, step0 + k)
+        for k in range(n_valid):
+            e = ep0 - 1
+            assert batch["reward"][b, k] == e * 100 + step0 + k
+            assert batch["action"][b, k] == (step0 + k) % 4
+        assert not batch["obs"][b, n_valid + 1 :].any()  # no other episode leaks in
+        # Termination only on an episode's last transition.
+        if batch["done"][b].any():
+            assert batch["done"][b, n_valid - 1] == 1 and batch["done"][b].sum() == 1
+
+
+def test_replay_state_round_trip(tmp_path: Path) -> None:
+    replay = SequenceReplay(40, seq_len=4)
+    fill(replay, [6, 8, 12, 9, 7])
+    replay.save(tmp_path / "replay.npz", {"token": np.array("abc")})
+    again = SequenceReplay(40, seq_len=4)
+    extra = again.load(tmp_path / "replay.npz")
+    assert str(extra["token"]) == "abc" and (again.pos, again.size) == (replay.pos, replay.size)
+    a, b = (r.sample(32, np.random.default_rng(5)) for r in (replay, again))
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+    fill(replay, [3], first_id=9)
+    fill(again, [3], first_id=9)  # both go on identically after the round trip
+    np.testing.assert_array_equal(replay.episode, again.episode)
+    with pytest.raises(ValueError, match="does not fit"):
+        SequenceReplay(41, seq_len=4).load(tmp_path / "replay.npz")
+
+
+def test_td_loss_runs_on_a_replay_batch(net: QNetwork) -> None:
+    replay = SequenceReplay(100, seq_len=4)
+    fill(replay, [5, 7])
+    batch = to_tensors(replay.sample(3, np.random.default_rng(0)))
+    loss = td_loss(net, net, batch, 0.99)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+
+
+# -- checkpoints and the policy ----------------------------------------------------------------
+def tiny_config(**changes: object) -> TrainConfig:
+    """A run of seconds: a fixed obstacle-free scene, a short budget, small batches."""
+    base = dict(
+        episodes=4, n_envs=1, budget=5, fixed_scene=4242, curriculum=(0, 0), curriculum_spread=0,
+        batch=2, seq_len=4, lstm_hidden=16, learning_starts=4, train_every=2,
+        target_update_every=3, replay_steps=200, eval_every=0, checkpoint_every=1, threads=1,
+    )  # fmt: skip
+    return TrainConfig(**{**base, **changes})
+
+
+def test_checkpoint_round_trip_and_policy(tmp_path: Path, net: QNetwork) -> None:
+    optimizer = torch.optim.Adam(net.parameters())
+    counters = {"episode": 3, "env_steps": 7, "updates": 1, "credit": 0}
+    state = checkpoint_state(
+        net, net, optimizer, counters, np.random.default_rng(0), tiny_config(), "id"
+    )
+    save_checkpoint(state, tmp_path / "c.pt")
+    loaded = network_from_checkpoint(load_checkpoint(tmp_path / "c.pt"), tmp_path / "c.pt")
+    for (k, a), b in zip(net.state_dict().items(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    policy = AgentPolicy.from_checkpoint(tmp_path / "c.pt")
+    assert policy.name == "agent"
+    obs = [obs_of(0, t) for t in range(3)]
+    policy.reset()
+    first = [policy.q_values(o) for o in obs]
+    policy.reset()  # a new episode starts from the zero state again
+    again = [policy.q_values(o) for o in obs]
+    np.testing.assert_array_equal(np.array(first), np.array(again))
+    assert policy.act(obs[0], {}) in range(4)
+
+
+def test_malformed_checkpoints_are_rejected_naming_the_file(tmp_path: Path) -> None:
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint")
+    with pytest.raises(CheckpointError, match=r"notes\.pt: not a readable"):
+        load_checkpoint(text)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(CheckpointError, match=r"other\.pt: not a curiosity checkpoint"):
+        AgentPolicy.from_checkpoint(other)
+    code = tmp_path / "code.pt"
+    torch.save({"format": "curiosity-dqn/1", "obj": Path("x")}, code)
+    with pytest.raises(CheckpointError, match=r"code\.pt"):  # weights_only refuses objects
+        load_checkpoint(code)
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"format": "curiosity-dqn/1", "lstm_hidden": 8, "network": {"x": torch.ones(1)}},
+               wrong)  # fmt: skip
+    with pytest.raises(CheckpointError, match=r"wrong\.pt: 'network' does not fit"):
+        AgentPolicy.from_checkpoint(wrong)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+# -- training ----------------------------------------------------------------------------------
+def rows(out: Path) -> list[dict[str, str]]:
+    with open(out / "train.csv", newline="") as f:
+        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in csv.DictReader(f)]
+
+
+def test_resume_after_ctrl_c_continues_exactly(tmp_path: Path, monkeypatch) -> None:
+    config = tiny_config(checkpoint_every=3)  # so the stop writes a checkpoint off schedule
+    straight = torch.load(train(config, tmp_path / "a", progress=False), weights_only=True)
+
+    calls = {"n": 0}
+    real_step = OrbitEnv.step
+    third = sum(int(r["steps"]) for r in rows(tmp_path / "a")[:2]) + 2
+
+    def step(self, action):  # Ctrl-C in the middle of the third episode
+        calls["n"] += 1
+        if calls["n"] == third:
+            signal.raise_signal(signal.SIGINT)
+        return real_step(self, action)
+
+    monkeypatch.setattr(OrbitEnv, "step", step)
+    stopped = torch.load(train(config, tmp_path / "b", progress=False), weights_only=True)
+    assert stopped["counters"]["episode"] == 2  # the interrupted episode is redone on resume
+    monkeypatch.setattr(OrbitEnv, "step", real_step)
+    resumed = torch.load(train(config, tmp_path / "b", resume=True, progress=False),
+                         weights_only=True)  # fmt: skip
+
+    assert resumed["counters"] == straight["counters"] and straight["counters"]["updates"] > 0
+    for key in ("network", "target"):
+        for name, value in straight[key].items():
+            assert torch.equal(value, resumed[key][name]), (key, name)
+    for a, b in zip(straight["optimizer"]["state"].values(),
+                    resumed["optimizer"]["state"].values(), strict=True):  # fmt: skip
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")
+    assert (tmp_path / "b" / "train.rrd").stat().st_size > 0
+    with pytest.raises(CheckpointError, match="different configuration"):
+        train(dataclasses.replace(config, lr=1e-3), tmp_path / "b", resume=True, progress=False)
+    with pytest.raises(FileExistsError):
+        train(config, tmp_path / "b", progress=False)
+
+
+def episode_returns(env: OrbitEnv, policy, space, seeds: range) -> list[float]:
+    out = []
+    for seed in seeds:
+        obs, info = env.reset(seed=seed, options={"space": space})
+        policy.reset(seed=seed)
+        total, done = 0.0, False
+        while not done:
+            obs, r, terminated, truncated, info = env.step(policy.act(obs, info))
+            total, done = total + r, terminated or truncated
+        out.append(total)
+    return out
+
+
+def test_training_beats_random_on_an_easy_scene(tmp_path: Path) -> None:
+    # Scene 4242 without obstacles, with w_p = 0.2: a request costs 0.8 while the learning
+    # reward of a step is at most 0.2, so every request loses and the best policy never asks,
+    # whatever the trainee learns. A random policy asks a quarter of the time. The agent must
+    # learn not to.
+    config = tiny_config(
+        episodes=20, n_envs=2, budget=10, batch=8, seq_len=8, lstm_hidden=64, lr=1e-3, w_p=0.2,
+        learning_starts=60, train_every=2, target_update_every=25, epsilon_fraction=0.6,
+        replay_steps=2000, checkpoint_every=1000, rerun=False,
+    )  # fmt: skip
+    agent = AgentPolicy.from_checkpoint(train(config, tmp_path, progress=False))
+    env = OrbitEnv(config.env_config())
+    space = render_space(SceneConfig(n_obs=(0, 0)), 4242)
+    seeds = range(100, 104)
+    learned = np.mean(episode_returns(env, agent, space, seeds))
+    random = np.mean(episode_returns(env, make_policy("random"), space, seeds))
+    assert random < -0.3  # the task is what the comment says
+    assert learned > random + 0.3
+
+
+def test_cli_defaults_match_the_config() -> None:
+    from agent.cli import TRAIN_OPTIONS
+
+    defaults = TrainConfig()
+    for flag, field, _, shown, _ in TRAIN_OPTIONS:
+        assert getattr(defaults, field) == shown, flag
+
+
+def test_cli_refuses_to_overwrite_a_run(tmp_path: Path) -> None:
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    with pytest.raises(SystemExit):
+        main(["train", "--out", str(tmp_path), "--episodes", "1"])
+    with pytest.raises(SystemExit):
+        main(["train", "--out", str(tmp_path), "--resume"])  # not a checkpoint
