@@ -179,7 +179,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--seq-len", "seq_len", "positive", 16, "steps per sequence (first half: burn-in)"),
     ("--replay-steps", "replay_steps", "positive", 30_000, "replay capacity (35 KB a step)"),
     ("--learning-starts", "learning_starts", "non_negative", 2000, "transitions before updates"),
-    ("--train-every", "train_every", "positive", 8, "env steps per gradient update"),
+    ("--train-every", "train_every", "positive", 32, "env steps per gradient update"),
     ("--target-update-every", "target_update_every", "positive", 500, "updates per target copy"),
     ("--epsilon-fraction", "epsilon_fraction", "float", 0.4, "episodes fraction of eps decay"),
     ("--curriculum", "curriculum", "range", (10, 20), "obstacles at first and last episode"),

@@ -75,8 +75,10 @@ class TrainConfig:
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000
     """Transitions in replay before the first update."""
-    train_every: int = 8
-    """Environment steps (over all environments) per gradient update."""
+    train_every: int = 32
+    """Environment steps (over all environments) per gradient update. With batch 16 x 16 this
+    replays each step 8 times, as Atari DQN does (32 x 1 every 4 steps); an update costs about
+    200 ms on 2 cores, so every 8 steps made training 3x slower (20 against 60 steps/s)."""
     target_update_every: int = 500
     """Gradient updates between copies of the online network into the target network."""
     max_grad_norm: float = 10.0
