@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from agent.checkpoint import load_checkpoint, network_from_checkpoint
-from agent.dqn import N_ACTIONS, LSTMState, QNetwork
+from agent.dqn import LSTMState, QNetwork, allowed_actions
 
 Observation = dict[str, np.ndarray]
 
@@ -60,9 +60,10 @@ class AgentPolicy:
 
     def act(self, observation: Observation, info: dict[str, Any]) -> int:
         q = self.q_values(observation)  # always: the LSTM must see every step
+        allowed = allowed_actions(torch.from_numpy(observation["image"])).numpy()
         if self.epsilon and self._rng.random() < self.epsilon:
-            return int(self._rng.integers(N_ACTIONS))
-        return int(q.argmax())
+            return int(self._rng.choice(np.flatnonzero(allowed)))
+        return int(np.where(allowed, q, -np.inf).argmax())
 
 
 __all__ = ["AgentPolicy", "observation_tensors"]

@@ -72,21 +72,47 @@ class QNetwork(nn.Module):
         return q, new_state
 
 
+STAY = 0
+
+
+def allowed_actions(image: torch.Tensor) -> torch.Tensor:
+    """(..., A) bool: the actions that do something in each state image (..., 84, 84, 5).
+
+    A stay with no tracked box (channel 3 empty) changes nothing and costs no time. Left
+    selectable, it is a trap for a value learner: while every value is still negative (asking
+    costs), the no-op's discounted ``gamma max Q`` beats them all and the greedy agent idles
+    until the step cap. So it is masked wherever the state shows no track, when acting and in
+    the targets alike.
+    """
+    tracked = image[..., 3].flatten(-2).amax(dim=-1) > 0
+    allowed = torch.ones((*tracked.shape, N_ACTIONS), dtype=torch.bool, device=image.device)
+    allowed[..., STAY] = tracked
+    return allowed
+
+
+def masked(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """Q values with disallowed actions at -inf, so argmax and max never pick them."""
+    return q.masked_fill(~allowed, float("-inf"))
+
+
 def double_q_targets(
     q_online_next: torch.Tensor,
     q_target_next: torch.Tensor,
     rewards: torch.Tensor,
     dones: torch.Tensor,
     gamma: float,
+    allowed_next: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Double-Q targets r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a)).
 
     The online network picks the next action and the target network values it, which removes
     the max operator's upward bias. ``q_*_next`` (..., A); ``rewards`` and ``dones`` (...).
     ``dones`` is termination only: a truncated episode still bootstraps. No gradient flows.
+    ``allowed_next`` (..., A) restricts the argmax to the actions the next state allows.
     """
     with torch.no_grad():
-        best = q_online_next.argmax(dim=-1, keepdim=True)
+        chooser = q_online_next if allowed_next is None else masked(q_online_next, allowed_next)
+        best = chooser.argmax(dim=-1, keepdim=True)
         next_value = q_target_next.gather(-1, best).squeeze(-1)
         return rewards + gamma * (1.0 - dones.to(rewards.dtype)) * next_value
 
@@ -138,7 +164,12 @@ def td_loss(
     with torch.no_grad():
         q_target_all, _ = target(obs, pos)
     targets = double_q_targets(
-        q_all[:, 1:].detach(), q_target_all[:, 1:], batch["reward"], batch["done"], gamma
+        q_all[:, 1:].detach(),
+        q_target_all[:, 1:],
+        batch["reward"],
+        batch["done"],
+        gamma,
+        allowed_actions(obs[:, 1:]),
     )
     return sequence_loss(
         q_all[:, :-1], batch["action"], targets, batch["valid"], batch.get("exact_start")
@@ -149,8 +180,10 @@ __all__ = [
     "IMAGE_SHAPE",
     "N_ACTIONS",
     "QNetwork",
+    "allowed_actions",
     "double_q_targets",
     "latter_half_mask",
+    "masked",
     "sequence_loss",
     "td_loss",
 ]

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from agent.agent_policy import observation_tensors
 from agent.checkpoint import TRAINING_KEYS, load_checkpoint, restore_rng, save_checkpoint
-from agent.dqn import N_ACTIONS, QNetwork, td_loss
+from agent.dqn import QNetwork, allowed_actions, masked, td_loss
 from agent.env import EnvConfig, OrbitEnv
 from agent.replay import SequenceReplay
 from agent.train_log import TrainLog
@@ -288,14 +288,17 @@ def train(
                 while any(r is None for r in results):
                     if stop.requested:
                         raise KeyboardInterrupt
+                    images, positions = observation_tensors(obs)
                     with torch.no_grad():
-                        q, lstm_state = q_net(*observation_tensors(obs), lstm_state)
-                    greedy = q[:, 0].argmax(dim=1).tolist()
+                        q, lstm_state = q_net(images, positions, lstm_state)
+                    allowed = allowed_actions(images[:, 0])
+                    greedy = masked(q[:, 0], allowed).argmax(dim=1).tolist()
                     for j, e in enumerate(ids):
                         if results[j] is not None:
                             continue  # this episode is over: it waits for the round's end
                         explore = rng.random() < epsilon_at(config, e)
-                        action = int(rng.integers(N_ACTIONS)) if explore else greedy[j]
+                        choices = torch.nonzero(allowed[j]).flatten().tolist()
+                        action = choices[int(rng.integers(len(choices)))] if explore else greedy[j]
                         next_obs, r, terminated, truncated, info = envs[j].step(action)
                         staged[j].append((obs[j], action, r, terminated))
                         obs[j], returns[j] = next_obs, returns[j] + r

@@ -307,3 +307,19 @@ def test_cli_refuses_to_overwrite_a_run(tmp_path: Path) -> None:
         main(["train", "--out", str(tmp_path), "--episodes", "1"])
     with pytest.raises(SystemExit):
         main(["train", "--out", str(tmp_path), "--resume"])  # not a checkpoint
+
+
+def test_stay_is_masked_where_nothing_is_tracked() -> None:
+    from agent.dqn import allowed_actions, double_q_targets, masked
+
+    images = torch.zeros(2, 84, 84, 5, dtype=torch.uint8)
+    images[1, 10:20, 10:20, 3] = 255  # a tracked box in the second state
+    allowed = allowed_actions(images)
+    assert allowed.tolist() == [[False, True, True, True], [True, True, True, True]]
+    q = torch.tensor([[5.0, -1.0, -2.0, -3.0], [5.0, -1.0, -2.0, -3.0]])
+    assert masked(q, allowed).argmax(dim=1).tolist() == [1, 0]
+    # The double-Q target takes the online argmax among allowed actions only:
+    # state 0 must value action 1 (-1 in the target net), not the masked stay (+5).
+    target_q = torch.tensor([[5.0, -1.0, 0.0, 0.0], [5.0, -1.0, 0.0, 0.0]])
+    t = double_q_targets(q, target_q, torch.zeros(2), torch.zeros(2), 0.5, allowed)
+    assert t.tolist() == [-0.5, 2.5]
