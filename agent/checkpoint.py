@@ -77,6 +77,16 @@ def network_from_checkpoint(state: dict[str, Any], path: Path, key: str = "netwo
     return net.eval()
 
 
+def export_policy(checkpoint: Path, out: Path) -> Path:
+    """Write only what a policy needs (``POLICY_KEYS``) from a training checkpoint: a file a
+    quarter the size, which is what ships as the package's agent."""
+    state = load_checkpoint(Path(checkpoint))
+    network_from_checkpoint(state, Path(checkpoint))  # refuse a network that does not fit
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint({k: state[k] for k in POLICY_KEYS}, Path(out))
+    return Path(out)
+
+
 # -- random-number states ------------------------------------------------------------------
 def rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
     """Every random stream training draws from, as weights_only-loadable values."""
@@ -98,6 +108,7 @@ def restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
 __all__ = [
     "FORMAT",
     "CheckpointError",
+    "export_policy",
     "load_checkpoint",
     "network_from_checkpoint",
     "restore_rng",

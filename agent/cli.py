@@ -50,6 +50,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.set_defaults(run=run_bench, subparser=b)
     register_evaluate(sub)
     register_train(sub)
+    x = sub.add_parser(
+        "export",
+        help="export a training checkpoint's policy (the shipped agent)",
+        description="Write only the Q-network of a training checkpoint, by default to the "
+        "package's agent/weights/agent.pt, which `--strategies agent` uses without --checkpoint.",
+    )
+    x.add_argument("--checkpoint", type=Path, required=True, help="training checkpoint.pt")
+    x.add_argument("--out", type=Path, default=None, help="policy file (default: the shipped one)")
+    x.set_defaults(run=run_export, subparser=x)
 
 
 def register_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -246,4 +255,15 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except CheckpointError as exc:
         parser.error(f"--resume: {exc}")
     print(path)
+    return 0
+
+
+def run_export(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from agent.checkpoint import CheckpointError, export_policy
+    from agent.policies import DEFAULT_AGENT
+
+    try:
+        print(export_policy(args.checkpoint, args.out or DEFAULT_AGENT))
+    except CheckpointError as exc:
+        parser.error(f"--checkpoint: {exc}")
     return 0

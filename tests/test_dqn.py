@@ -323,3 +323,16 @@ def test_stay_is_masked_where_nothing_is_tracked() -> None:
     target_q = torch.tensor([[5.0, -1.0, 0.0, 0.0], [5.0, -1.0, 0.0, 0.0]])
     t = double_q_targets(q, target_q, torch.zeros(2), torch.zeros(2), 0.5, allowed)
     assert t.tolist() == [-0.5, 2.5]
+
+
+def test_export_keeps_only_the_policy(tmp_path: Path) -> None:
+    from agent.checkpoint import POLICY_KEYS, export_policy, load_checkpoint
+
+    ckpt = train(tiny_config(episodes=2), tmp_path / "run", progress=False)
+    out = export_policy(ckpt, tmp_path / "agent.pt")
+    assert set(load_checkpoint(out)) == set(POLICY_KEYS)
+    assert out.stat().st_size < 0.5 * Path(ckpt).stat().st_size
+    policy = AgentPolicy.from_checkpoint(out)
+    original = AgentPolicy.from_checkpoint(ckpt)
+    for a, b in zip(policy.network.parameters(), original.network.parameters(), strict=True):
+        assert torch.equal(a, b)

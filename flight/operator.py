@@ -1,0 +1,411 @@
+"""The runner's side of the operator channel: ask a human for the subject's box over MQTT.
+
+When the curiosity policy decides to query, the drone publishes the current view as a JPEG on
+``<prefix>request`` and waits for one answer on ``<prefix>reply`` (see docs/operator_protocol.md).
+The operator is remote and fallible, and the link is shared, so everything that arrives is
+distrusted: a reply is returned only if it parses, names a request that is still waiting, and
+carries a box that :func:`trainee.boxes.validate_box` accepts for that request's image size.
+Anything else is logged, kept in :attr:`OperatorChannel.rejected`, and never reaches the trainee,
+because one bad label would poison the online detector. A silent operator costs at most
+``timeout_s``: the flight goes on without the label (:class:`OperatorTimeout`).
+
+The correlation id travels in the payload, not in MQTT 5 properties, so the channel also works
+with MQTT 3.1.1 brokers such as amqtt.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import json
+import logging
+import math
+import socket
+import time
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
+
+import aiomqtt
+import cv2
+import numpy as np
+
+from trainee.boxes import BoxError, validate_box
+
+log = logging.getLogger(__name__)
+
+PROTOCOL_VERSION = 1
+NODELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
+"""Nagle's algorithm adds ~40 ms each way to small MQTT packets on loopback; turn it off."""
+EXCERPT_CHARS = 160
+_FORGET_AFTER = 4096  # ids of finished requests kept to tell late/duplicate from unknown
+
+# Reasons a reply is rejected; each rejection's text starts with one of these.
+REJECT_JSON = "malformed JSON"
+REJECT_FIELD = "bad field"
+REJECT_UNKNOWN = "unknown request_id"
+REJECT_LATE = "late reply"
+REJECT_DUPLICATE = "duplicate reply"
+REJECT_BOX = "bad box"
+
+
+class OperatorError(RuntimeError):
+    """The channel cannot serve requests (not connected, or the broker connection was lost)."""
+
+
+class OperatorTimeout(TimeoutError):  # noqa: N818 - named for what the caller experiences
+    """No valid reply arrived in time; the request is abandoned and a later reply is rejected."""
+
+    def __init__(self, request_id: str, timeout_s: float) -> None:
+        super().__init__(f"operator gave no valid reply to {request_id} within {timeout_s:g} s")
+        self.request_id = request_id
+        self.timeout_s = timeout_s
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """How to reach the broker and which mission's topics to use.
+
+    ``prefix`` defaults to ``curiosity/<mission_id>/``. TLS is on when ``tls_ca_file`` is set
+    (``tls_cert_file``/``tls_key_file`` add a client certificate).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 1883
+    mission_id: str = "mission"
+    prefix: str | None = None
+    qos: int = 1
+    timeout_s: float = 30.0
+    connect_timeout_s: float = 5.0
+    username: str | None = None
+    password: str | None = None
+    tls_ca_file: Path | str | None = None
+    tls_cert_file: Path | str | None = None
+    tls_key_file: Path | str | None = None
+    client_id: str | None = None
+    jpeg_quality: int = 90
+    keepalive_s: int = 30
+
+    def __post_init__(self) -> None:
+        if self.qos not in (0, 1, 2):
+            raise ValueError(f"qos must be 0, 1 or 2, got {self.qos}")
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s must be positive, got {self.timeout_s}")
+        if any(c in self.topic_prefix for c in "+#"):
+            raise ValueError(f"topic prefix {self.topic_prefix!r} must not contain wildcards")
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise ValueError("tls_cert_file and tls_key_file go together")
+
+    @property
+    def topic_prefix(self) -> str:
+        prefix = self.prefix if self.prefix is not None else f"curiosity/{self.mission_id}/"
+        return prefix if prefix.endswith("/") else prefix + "/"
+
+    @property
+    def request_topic(self) -> str:
+        return self.topic_prefix + "request"
+
+    @property
+    def reply_topic(self) -> str:
+        return self.topic_prefix + "reply"
+
+    def tls_params(self) -> aiomqtt.TLSParameters | None:
+        """aiomqtt's TLS settings, or None for plain TCP."""
+        if self.tls_ca_file is None:
+            return None
+        return aiomqtt.TLSParameters(
+            ca_certs=str(self.tls_ca_file),
+            certfile=None if self.tls_cert_file is None else str(self.tls_cert_file),
+            keyfile=None if self.tls_key_file is None else str(self.tls_key_file),
+        )
+
+    def client(self) -> aiomqtt.Client:
+        """An unconnected aiomqtt client with TCP_NODELAY and these credentials."""
+        identifier = self.client_id or f"curiosity-flight-{uuid.uuid4().hex[:12]}"
+        return aiomqtt.Client(
+            self.host,
+            self.port,
+            username=self.username,
+            password=self.password,
+            identifier=identifier,
+            tls_params=self.tls_params(),
+            socket_options=NODELAY,
+            timeout=self.connect_timeout_s,
+            keepalive=self.keepalive_s,
+            logger=logging.getLogger(f"{__name__}.mqtt"),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class OperatorAnswer:
+    """One accepted reply. ``box`` is validated and clipped (x0, y0, x1, y1), None if not visible."""
+
+    request_id: str
+    visible: bool
+    box: np.ndarray | None
+    latency_s: float
+    step: int = 0
+    azimuth_deg: float = 0.0
+    frame_id: int = 0
+    width: int = 0
+    height: int = 0
+    operator: str | None = None
+
+
+@dataclass
+class _Pending:
+    future: asyncio.Future[OperatorAnswer]
+    step: int
+    azimuth_deg: float
+    frame_id: int
+    width: int
+    height: int
+    started: float = field(default_factory=time.monotonic)
+
+
+class ReplyError(ValueError):
+    """A reply that is not answered with; ``str()`` starts with one of the ``REJECT_*`` reasons."""
+
+
+def encode_jpeg(image_rgb: np.ndarray, quality: int = 90) -> bytes:
+    """JPEG bytes of an RGB uint8 image (OpenCV wants BGR)."""
+    image = np.asarray(image_rgb)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be HxWx3 uint8 RGB, got {image.dtype} {image.shape}")
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def _reject_constant(name: str) -> float:
+    raise ReplyError(f"{REJECT_JSON}: non-standard constant {name}")
+
+
+def parse_reply(payload: bytes) -> dict[str, Any]:
+    """Decode a reply and check its types; raises :class:`ReplyError`. The box is checked later,
+    against the size of the image it refers to."""
+    try:
+        doc = json.loads(payload.decode("utf-8"), parse_constant=_reject_constant)
+    except UnicodeDecodeError as exc:
+        raise ReplyError(f"{REJECT_JSON}: not UTF-8 ({exc.reason})") from exc
+    except json.JSONDecodeError as exc:
+        raise ReplyError(f"{REJECT_JSON}: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise ReplyError(f"{REJECT_JSON}: top level is {type(doc).__name__}, not an object")
+    version = doc.get("version")
+    if type(version) is not int or version != PROTOCOL_VERSION:
+        raise ReplyError(f"{REJECT_FIELD}: version must be {PROTOCOL_VERSION}, got {version!r}")
+    if not isinstance(doc.get("request_id"), str):
+        raise ReplyError(f"{REJECT_FIELD}: request_id must be a string")
+    if not isinstance(doc.get("visible"), bool):
+        raise ReplyError(f"{REJECT_FIELD}: visible must be true or false")
+    operator = doc.get("operator")
+    if operator is not None and not isinstance(operator, str):
+        raise ReplyError(f"{REJECT_FIELD}: operator must be a string")
+    box = doc.get("box")
+    if doc["visible"]:
+        if box is None:
+            raise ReplyError(f"{REJECT_BOX}: visible is true but there is no box")
+        if not isinstance(box, list) or len(box) != 4:
+            raise ReplyError(f"{REJECT_BOX}: box must be a list of four numbers, got {box!r}")
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in box):
+            raise ReplyError(f"{REJECT_BOX}: box must be a list of four numbers, got {box!r}")
+        if not all(math.isfinite(v) for v in box):
+            raise ReplyError(f"{REJECT_BOX}: non-finite coordinate in {box!r}")
+    elif box is not None:
+        raise ReplyError(f"{REJECT_BOX}: visible is false but a box was given")
+    return doc
+
+
+def _excerpt(payload: bytes) -> str:
+    text = payload[:EXCERPT_CHARS].decode("utf-8", errors="replace")
+    return text + ("..." if len(payload) > EXCERPT_CHARS else "")
+
+
+class OperatorChannel:
+    """An MQTT connection that sends view requests and matches the operator's replies.
+
+    Use as ``async with OperatorChannel(config) as channel: answer = await channel.request(...)``.
+    Several requests may be in flight at once. :attr:`rejected` lists ``(reason, excerpt)`` for
+    every reply that was not used; :attr:`accepted` counts those that were.
+    """
+
+    def __init__(self, config: OperatorConfig) -> None:
+        self.config = config
+        self.rejected: list[tuple[str, str]] = []
+        self.accepted = 0
+        self._client: aiomqtt.Client | None = None
+        self._reader: asyncio.Task[None] | None = None
+        self._pending: dict[str, _Pending] = {}
+        self._finished: OrderedDict[str, str] = OrderedDict()  # id -> "late" | "answered"
+        self._failure: BaseException | None = None
+
+    async def __aenter__(self) -> Self:
+        client = self.config.client()
+        try:
+            await client.__aenter__()
+            await client.subscribe(
+                self.config.reply_topic, qos=self.config.qos, timeout=self.config.connect_timeout_s
+            )
+        except aiomqtt.MqttError as exc:
+            with contextlib.suppress(aiomqtt.MqttError):
+                await client.__aexit__(None, None, None)
+            raise OperatorError(
+                f"cannot connect to {self.config.host}:{self.config.port}: {exc}"
+            ) from exc
+        self._client = client
+        self._reader = asyncio.create_task(self._read(client), name="operator-replies")
+        log.info("operator channel on %s (mission %s)", self.config.topic_prefix, client.identifier)
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if self._reader is not None:
+            self._reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                await asyncio.wait_for(self._reader, timeout=self.config.connect_timeout_s)
+        self._fail_pending(OperatorError("operator channel closed"))
+        client, self._client = self._client, None
+        if client is not None:
+            with contextlib.suppress(aiomqtt.MqttError, asyncio.TimeoutError):
+                await asyncio.wait_for(
+                    client.__aexit__(None, None, None), timeout=self.config.connect_timeout_s
+                )
+
+    @property
+    def pending(self) -> int:
+        """Requests still waiting for a reply."""
+        return len(self._pending)
+
+    async def request(
+        self,
+        image_rgb: np.ndarray,
+        step: int,
+        azimuth_deg: float,
+        frame_id: int,
+        *,
+        timeout_s: float | None = None,
+    ) -> OperatorAnswer:
+        """Publish one view and wait for its first valid reply.
+
+        Raises :class:`OperatorTimeout` after ``timeout_s`` (default ``config.timeout_s``) and
+        :class:`OperatorError` if the channel is closed or the broker connection is lost.
+        """
+        if self._client is None or self._failure is not None:
+            raise OperatorError(f"operator channel not connected ({self._failure or 'closed'})")
+        jpeg = encode_jpeg(image_rgb, self.config.jpeg_quality)
+        height, width = image_rgb.shape[:2]
+        request_id = str(uuid.uuid4())
+        message = {
+            "version": PROTOCOL_VERSION,
+            "request_id": request_id,
+            "mission_id": self.config.mission_id,
+            "step": int(step),
+            "azimuth_deg": float(azimuth_deg),
+            "frame_id": int(frame_id),
+            "width": int(width),
+            "height": int(height),
+            "image_jpeg_b64": base64.b64encode(jpeg).decode("ascii"),
+            "sent_at": time.time(),
+        }
+        pending = _Pending(
+            asyncio.get_running_loop().create_future(),
+            int(step),
+            float(azimuth_deg),
+            int(frame_id),
+            int(width),
+            int(height),
+        )
+        self._pending[request_id] = pending  # before publishing: a reply may beat the PUBACK
+        timeout = self.config.timeout_s if timeout_s is None else timeout_s
+        try:
+            async with asyncio.timeout(timeout):
+                await self._client.publish(
+                    self.config.request_topic, json.dumps(message), qos=self.config.qos
+                )
+                return await pending.future
+        except TimeoutError:
+            log.warning("operator request %s (step %d) timed out after %g s", request_id, step, timeout)
+            raise OperatorTimeout(request_id, timeout) from None
+        except aiomqtt.MqttError as exc:
+            raise OperatorError(f"publishing request {request_id} failed: {exc}") from exc
+        finally:
+            # Timed out, cancelled or failed: a reply that still comes is late, not unknown.
+            if request_id not in self._finished:
+                self._finish(request_id, "late")
+
+    def _finish(self, request_id: str, how: str) -> None:
+        self._pending.pop(request_id, None)
+        self._finished[request_id] = how
+        while len(self._finished) > _FORGET_AFTER:
+            self._finished.popitem(last=False)
+
+    def _reject(self, reason: str, payload: bytes) -> None:
+        excerpt = _excerpt(payload)
+        self.rejected.append((reason, excerpt))
+        log.warning("rejected operator reply: %s; payload %r", reason, excerpt)
+
+    def handle_reply(self, payload: bytes) -> OperatorAnswer | None:
+        """Validate one reply and resolve its request; returns the answer, or None if rejected."""
+        received = time.monotonic()
+        try:
+            doc = parse_reply(payload)
+            request_id = doc["request_id"]
+            pending = self._pending.get(request_id)
+            if pending is None or pending.future.done():
+                how = self._finished.get(request_id)
+                if how == "late":
+                    raise ReplyError(f"{REJECT_LATE}: request {request_id} had timed out")
+                if how == "answered" or pending is not None:
+                    raise ReplyError(f"{REJECT_DUPLICATE}: request {request_id} already answered")
+                raise ReplyError(f"{REJECT_UNKNOWN}: {request_id}")
+            box = None
+            if doc["visible"]:
+                try:
+                    box = validate_box(doc["box"], pending.width, pending.height)
+                except BoxError as exc:
+                    raise ReplyError(f"{REJECT_BOX}: {exc}") from exc
+        except ReplyError as exc:
+            self._reject(str(exc), payload)
+            return None
+        answer = OperatorAnswer(
+            request_id=request_id,
+            visible=bool(doc["visible"]),
+            box=box,
+            latency_s=received - pending.started,
+            step=pending.step,
+            azimuth_deg=pending.azimuth_deg,
+            frame_id=pending.frame_id,
+            width=pending.width,
+            height=pending.height,
+            operator=doc.get("operator"),
+        )
+        pending.future.set_result(answer)
+        self._finish(request_id, "answered")
+        self.accepted += 1
+        return answer
+
+    async def _read(self, client: aiomqtt.Client) -> None:
+        try:
+            async for message in client.messages:
+                payload = message.payload
+                if not isinstance(payload, bytes | bytearray):
+                    payload = str(payload).encode()
+                self.handle_reply(bytes(payload))
+        except aiomqtt.MqttError as exc:
+            log.error("operator channel lost its broker connection: %s", exc)
+            self._failure = exc
+            self._fail_pending(OperatorError(f"broker connection lost: {exc}"))
+
+    def _fail_pending(self, error: BaseException) -> None:
+        for pending in self._pending.values():
+            if not pending.future.done():
+                pending.future.set_exception(error)

@@ -1,0 +1,418 @@
+"""The simulated vehicle's camera: renders the procedural world from the vehicle's pose and serves
+it as MJPEG over HTTP, as a real drone's video link would.
+
+The flight side never imports this module; it reads ``/stream.mjpg`` (or ``/frame.jpg``) with the
+same client it uses for a real camera. Every frame carries an increasing ``X-Frame-Id`` so that
+the simulated operator (which does import ``sitl``) can look up the true subject box of exactly
+the frame the flight runner asked about, via :meth:`SimCamera.truth`.
+
+Geometry: the world's ENU origin is the subject's geodetic position; the vehicle's pose arrives
+geodetic (as MAVLink telemetry would give it) and is converted with pymap3d. The camera looks
+along compass heading ``yaw_deg + gimbal_yaw_deg`` and elevation ``gimbal_pitch_deg`` with no roll.
+"""
+
+from __future__ import annotations
+
+import http.server
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+import pymap3d
+
+from agent.orbit import OrbitConfig
+from sitl.render import Renderer, mask_boxes
+from sitl.world import Scene, SceneConfig
+
+log = logging.getLogger(__name__)
+
+_SCENE_DEFAULTS = SceneConfig()
+_MAX_PITCH_DEG = 89.9
+"""Renderer.render uses a fixed world-up vector, which is the no-roll camera up for any pitch
+short of straight down; clamping keeps the view matrix defined at the nadir."""
+BOUNDARY = "curiosityframe"
+
+
+class VehiclePose(Protocol):
+    """What the camera needs from the vehicle (``sitl.vehicle`` or any stand-in)."""
+
+    @property
+    def lat(self) -> float: ...
+    @property
+    def lon(self) -> float: ...
+    @property
+    def alt_amsl(self) -> float: ...
+    @property
+    def yaw_deg(self) -> float:
+        """Compass heading of the nose: 0 north, 90 east."""
+        ...
+
+    @property
+    def gimbal_pitch_deg(self) -> float:
+        """Negative is down."""
+        ...
+
+    @property
+    def gimbal_yaw_deg(self) -> float:
+        """Relative to the nose, clockwise positive."""
+        ...
+
+
+@dataclass(frozen=True)
+class SimCameraConfig:
+    """Where the world sits on the Earth and how the camera renders and serves it."""
+
+    origin_lat: float
+    """Geodetic latitude of the subject (the ENU origin), degrees."""
+    origin_lon: float
+    origin_alt_amsl: float
+    """Altitude AMSL of the ground at the subject, metres."""
+    size: int = 128
+    """Square image side in pixels (128 for the fast trainee, 300 for SSD)."""
+    fov_deg: float = OrbitConfig().fov_deg
+    fps: float = 10.0
+    """Background render rate; the stream carries each rendered frame once."""
+    jpeg_quality: int = 90
+    host: str = "127.0.0.1"
+    port: int = 0
+    """0 picks a free port (tests run in parallel)."""
+    truth_capacity: int = 512
+    """Frames whose ground truth is kept: enough for an operator's answer to arrive late."""
+    hidden_threshold: float = _SCENE_DEFAULTS.hidden_threshold
+    """Visible fraction below which a frame has no true box, as in ``sitl.scene``."""
+    min_box_px: float = _SCENE_DEFAULTS.min_box_px
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.size <= 2048:
+            raise ValueError(f"size must be in [16, 2048], got {self.size}")
+        if not 0.0 < self.fps <= 60.0:
+            raise ValueError(f"fps must be in (0, 60], got {self.fps}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
+        if self.truth_capacity < 1:
+            raise ValueError(f"truth_capacity must be >= 1, got {self.truth_capacity}")
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """What the simulator knows about one frame; ``box`` is what an operator would draw."""
+
+    frame_id: int
+    timestamp: float
+    box: tuple[float, float, float, float] | None
+    """Subject box x0 y0 x1 y1 in pixels, None when hidden (below the thresholds) or unseen."""
+    visible_fraction: float
+    raw_box: tuple[float, float, float, float] | None
+    """Box of the subject's visible pixels whatever the thresholds say (None if no pixel)."""
+    eye_enu: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class SimFrame:
+    """One rendered frame: the pixels, their JPEG and the truth."""
+
+    frame_id: int
+    timestamp: float
+    image: np.ndarray = field(repr=False)
+    """(size, size, 3) uint8 RGB."""
+    jpeg: bytes = field(repr=False)
+    truth: FrameTruth
+
+
+def view_direction(heading_deg: float, pitch_deg: float) -> np.ndarray:
+    """Unit ENU vector of a camera at compass ``heading_deg`` and elevation ``pitch_deg``."""
+    h, p = math.radians(heading_deg), math.radians(pitch_deg)
+    return np.array([math.sin(h) * math.cos(p), math.cos(h) * math.cos(p), math.sin(p)])
+
+
+def camera_up(heading_deg: float, pitch_deg: float) -> np.ndarray:
+    """The no-roll up vector of that camera (what Renderer.render's world-up implies)."""
+    h, p = math.radians(heading_deg), math.radians(pitch_deg)
+    return np.array([-math.sin(h) * math.sin(p), -math.cos(h) * math.sin(p), math.cos(p)])
+
+
+def pose_to_view(
+    pose: VehiclePose, config: SimCameraConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eye (ENU m), view direction and up vector of the camera on ``pose``."""
+    east, north, up = pymap3d.geodetic2enu(
+        pose.lat,
+        pose.lon,
+        pose.alt_amsl,
+        config.origin_lat,
+        config.origin_lon,
+        config.origin_alt_amsl,
+    )
+    eye = np.array([float(east), float(north), float(up)])
+    heading = pose.yaw_deg + pose.gimbal_yaw_deg
+    pitch = max(-_MAX_PITCH_DEG, min(_MAX_PITCH_DEG, pose.gimbal_pitch_deg))
+    return eye, view_direction(heading, pitch), camera_up(heading, pitch)
+
+
+class SimCamera:
+    """Renders ``scene`` from ``pose_source()`` at ``config.fps`` and serves it over HTTP.
+
+    Rendering happens in one background thread (pybullet clients are not safe to share); the
+    HTTP server runs in its own threads and only ever sends already-encoded JPEGs.
+    """
+
+    def __init__(
+        self, scene: Scene, config: SimCameraConfig, pose_source: Callable[[], VehiclePose]
+    ) -> None:
+        self.scene = scene
+        self.config = config
+        self._pose_source = pose_source
+        self._full, self._alone = Renderer(), Renderer()
+        self._full.load(scene)
+        self._alone.load(scene, subject_only=True)
+        self._render_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._latest: SimFrame | None = None
+        self._next_id = 1
+        self._truths: OrderedDict[int, FrameTruth] = OrderedDict()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._server: http.server.ThreadingHTTPServer | None = None
+        self._server_thread: threading.Thread | None = None
+
+    # -- rendering ------------------------------------------------------------------------
+
+    def render_once(self) -> SimFrame:
+        """Render, encode and publish one frame from the current pose; returns it."""
+        pose = self._pose_source()
+        eye, direction, _ = pose_to_view(pose, self.config)
+        target = eye + 100.0 * direction
+        fov, size = self.config.fov_deg, self.config.size
+        n = len(self.scene.objects)
+        with self._render_lock:
+            timestamp = time.time()
+            image, mask = self._full.render(eye, target, fov, size)
+            assert image is not None
+            boxes, counts = mask_boxes(mask, n)
+            fraction = 0.0
+            if counts[0]:  # the subject-only render is only needed when the subject is seen
+                _, solo = self._alone.render(eye, target, fov, size, rgb=False)
+                unoccluded = int((solo == 0).sum())
+                fraction = min(1.0, counts[0] / unoccluded) if unoccluded else 0.0
+        raw = None if np.isnan(boxes[0, 0]) else tuple(float(v) for v in boxes[0])
+        shown = (
+            raw is not None
+            and fraction >= self.config.hidden_threshold
+            and min(raw[2] - raw[0], raw[3] - raw[1]) >= self.config.min_box_px
+        )
+        box = raw if shown else None
+        ok, buf = cv2.imencode(
+            ".jpg",
+            cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+            [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality],
+        )
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        with self._cond:
+            frame_id = self._next_id
+            self._next_id += 1
+            truth = FrameTruth(
+                frame_id,
+                timestamp,
+                box,  # type: ignore[arg-type]
+                fraction,
+                raw,  # type: ignore[arg-type]
+                (float(eye[0]), float(eye[1]), float(eye[2])),
+            )
+            self._truths[frame_id] = truth
+            while len(self._truths) > self.config.truth_capacity:
+                self._truths.popitem(last=False)
+            frame = SimFrame(frame_id, timestamp, image, buf.tobytes(), truth)
+            self._latest = frame
+            self._cond.notify_all()
+        return frame
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.config.fps
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.render_once()
+            except Exception:  # a bad pose must not kill the video link; log and keep going
+                log.exception("sim camera: render failed")
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < 0:  # fell behind (busy CPU): drop the backlog rather than burst
+                next_t = time.monotonic()
+                delay = 0.0
+            self._stop.wait(delay)
+
+    # -- what the simulated operator asks -------------------------------------------------
+
+    def truth(self, frame_id: int) -> tuple[float, float, float, float] | None:
+        """True subject box of frame ``frame_id``; None if hidden or the frame is unknown/old."""
+        info = self.frame_truth(frame_id)
+        return None if info is None else info.box
+
+    def frame_truth(self, frame_id: int) -> FrameTruth | None:
+        """Everything known about ``frame_id``, or None if never rendered or already evicted."""
+        with self._cond:
+            return self._truths.get(frame_id)
+
+    @property
+    def latest(self) -> SimFrame | None:
+        with self._cond:
+            return self._latest
+
+    def wait_frame(self, after_id: int, timeout: float) -> SimFrame | None:
+        """The latest frame once its id exceeds ``after_id``, or None after ``timeout`` s."""
+        with self._cond:
+            self._cond.wait_for(
+                lambda: (
+                    self._stop.is_set()
+                    or (self._latest is not None and self._latest.frame_id > after_id)
+                ),
+                timeout,
+            )
+            latest = self._latest
+        return latest if latest is not None and latest.frame_id > after_id else None
+
+    # -- serving ----------------------------------------------------------------------------
+
+    @property
+    def port(self) -> int:
+        if self._server is None:
+            raise RuntimeError("SimCamera not started")
+        return int(self._server.server_address[1])
+
+    @property
+    def url(self) -> str:
+        """Base URL, e.g. ``http://127.0.0.1:PORT``."""
+        return f"http://{self.config.host}:{self.port}"
+
+    @property
+    def stream_url(self) -> str:
+        return f"{self.url}/stream.mjpg"
+
+    def start(self, *, render: bool = True) -> SimCamera:
+        """Start the HTTP server and (unless ``render`` is False) the render thread."""
+        if self._server is not None:
+            return self
+        self._stop.clear()
+        self._server = http.server.ThreadingHTTPServer(
+            (self.config.host, self.config.port), _handler_for(self)
+        )
+        self._server.daemon_threads = True
+        self._server_thread = threading.Thread(
+            target=self._server.serve_forever, name="sim-camera-http", daemon=True
+        )
+        self._server_thread.start()
+        if render:
+            self._thread = threading.Thread(
+                target=self._render_loop, name="sim-camera-render", daemon=True
+            )
+            self._thread.start()
+        log.info(
+            "sim camera serving %s at %.1f fps, %d px",
+            self.stream_url,
+            self.config.fps,
+            self.config.size,
+        )
+        return self
+
+    def stop(self) -> None:
+        """Stop rendering and serving; open streams end."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+            self._server = None
+        if self._server_thread is not None:
+            self._server_thread.join(timeout=5.0)
+            self._server_thread = None
+
+    def close(self) -> None:
+        """Stop and release the renderers."""
+        self.stop()
+        with self._render_lock:
+            self._full.close()
+            self._alone.close()
+
+    def __enter__(self) -> SimCamera:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+
+def _part_headers(frame: SimFrame) -> list[tuple[str, str]]:
+    return [
+        ("Content-Type", "image/jpeg"),
+        ("Content-Length", str(len(frame.jpeg))),
+        ("X-Frame-Id", str(frame.frame_id)),
+        ("X-Timestamp", f"{frame.timestamp:.6f}"),
+    ]
+
+
+def _handler_for(camera: SimCamera) -> type[http.server.BaseHTTPRequestHandler]:
+    """A request handler class bound to ``camera`` (http.server wants a class)."""
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        server_version = "CuriositySimCamera/1"
+
+        def log_message(self, format: str, *args: object) -> None:
+            log.debug("sim camera http: " + format, *args)
+
+        def do_GET(self) -> None:
+            path = self.path.split("?", 1)[0]
+            try:
+                if path == "/stream.mjpg":
+                    self._stream()
+                elif path == "/frame.jpg":
+                    self._single()
+                else:
+                    self.send_error(404, "try /stream.mjpg or /frame.jpg")
+            except (BrokenPipeError, ConnectionResetError):
+                log.debug("sim camera: client %s went away", self.client_address)
+
+        def _single(self) -> None:
+            frame = camera.wait_frame(0, timeout=2.0)
+            if frame is None:
+                self.send_error(503, "no frame rendered yet")
+                return
+            self.send_response(200)
+            for name, value in _part_headers(frame):
+                self.send_header(name, value)
+            self.send_header("Cache-Control", "no-cache")
+            self.end_headers()
+            self.wfile.write(frame.jpeg)
+
+        def _stream(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+            self.send_header("Cache-Control", "no-cache")
+            self.end_headers()
+            last = 0
+            while not camera.stopping:
+                frame = camera.wait_frame(last, timeout=0.5)
+                if frame is None:
+                    continue
+                last = frame.frame_id
+                head = "".join(f"{k}: {v}\r\n" for k, v in _part_headers(frame))
+                self.wfile.write(f"--{BOUNDARY}\r\n{head}\r\n".encode("ascii"))
+                self.wfile.write(frame.jpeg)
+                self.wfile.write(b"\r\n")
+                self.wfile.flush()
+
+    return Handler
