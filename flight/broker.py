@@ -26,9 +26,9 @@ import subprocess
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import astuple, dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Literal, Protocol, Self
 
 log = logging.getLogger(__name__)
@@ -95,14 +95,18 @@ class BrokerTLS:
 class MosquittoBroker:
     """A mosquitto subprocess on ``127.0.0.1:<free port>``; a context manager that stops it.
 
-    ``password_file`` turns anonymous access off. ``log_path`` holds mosquitto's stdout, which
-    :class:`BrokerError` quotes when the broker fails to start.
+    ``users`` (name -> password) or ``password_file`` turns anonymous access off; ``tls`` serves
+    TLS instead of plain TCP. As root, mosquitto drops to user ``mosquitto`` before it reads
+    these files, so they are copied into the broker's own world-readable temp directory (fine
+    for a loopback test broker; a field broker keeps its key private). ``log_path`` holds
+    mosquitto's stdout, which :class:`BrokerError` quotes when the broker fails to start.
     """
 
     def __init__(
         self,
         *,
         port: int | None = None,
+        users: Mapping[str, str] | None = None,
         password_file: Path | None = None,
         tls: BrokerTLS | None = None,
         executable: str | None = None,
@@ -110,15 +114,29 @@ class MosquittoBroker:
         self.host = LOOPBACK
         self.port = port or 0
         self._fixed_port = port is not None
-        self.password_file = password_file
-        self.tls = tls
         self.executable = executable or shutil.which("mosquitto") or "/usr/sbin/mosquitto"
         self._dir = Path(tempfile.mkdtemp(prefix="curiosity-mosquitto-"))
-        # The broker may run as user 'mosquitto' and must be able to read its config and files.
         self._dir.chmod(0o755)
         self.config_path = self._dir / "mosquitto.conf"
         self.log_path = self._dir / "mosquitto.log"
         self._proc: subprocess.Popen[bytes] | None = None
+        self.password_file: Path | None = None
+        if password_file is not None:
+            self.password_file = self._readable_copy(Path(password_file), "passwd")
+        for name, secret in (users or {}).items():
+            self.password_file = add_password(self._dir / "passwd", name, secret)
+        self.tls = None
+        if tls is not None:
+            copies = [
+                self._readable_copy(Path(p), f"tls_{i}.pem") for i, p in enumerate(astuple(tls))
+            ]
+            self.tls = BrokerTLS(*copies)
+
+    def _readable_copy(self, path: Path, name: str) -> Path:
+        target = self._dir / name
+        shutil.copyfile(path, target)
+        target.chmod(0o644)
+        return target
 
     @staticmethod
     def available() -> bool:
@@ -167,11 +185,17 @@ class MosquittoBroker:
                 )
             proc = self._proc
             deadline = time.monotonic() + START_TIMEOUT_S
-            if _wait_listening(self.host, self.port, deadline, lambda p=proc: p.poll() is None):
-                log.info("mosquitto listening on %s:%d (pid %d)", self.host, self.port, proc.pid)
-                return self
-            self.stop()
-        raise BrokerError(f"mosquitto did not start; its log says:\n{self.log()}")
+            alive = lambda p=proc: p.poll() is None  # noqa: E731
+            if _wait_listening(self.host, self.port, deadline, alive):
+                # A process that took the port first would answer too; mosquitto then exits.
+                time.sleep(0.05)
+                if alive():
+                    log.info("mosquitto on %s:%d (pid %d)", self.host, self.port, proc.pid)
+                    return self
+            self._terminate()
+        message = f"mosquitto did not start; its log says:\n{self.log()}"
+        shutil.rmtree(self._dir, ignore_errors=True)
+        raise BrokerError(message)
 
     def log(self) -> str:
         """What mosquitto has written so far."""
@@ -181,7 +205,11 @@ class MosquittoBroker:
             return ""
 
     def stop(self) -> None:
-        """Terminate the broker (kill it if it lingers) and remove its directory."""
+        """Terminate the broker and remove its directory; a stopped broker is not restarted."""
+        self._terminate()
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+    def _terminate(self) -> None:
         proc, self._proc = self._proc, None
         if proc is not None and proc.poll() is None:
             proc.terminate()
@@ -202,11 +230,8 @@ class MosquittoBroker:
     def __enter__(self) -> Self:
         return self if self.running else self.start()
 
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.stop()
-        shutil.rmtree(self._dir, ignore_errors=True)
 
 
 class EmbeddedBroker:
@@ -236,13 +261,17 @@ class EmbeddedBroker:
         return {
             "listeners": {"default": {"type": "tcp", "bind": f"{self.host}:{self.port}"}},
             # Only the anonymous-auth plugin: the $SYS and packet-logging plugins cost time.
-            "plugins": {"amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}},
+            "plugins": {
+                "amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}
+            },
         }
 
     def start(self) -> Self:
         """Start the broker thread; returns once the listener is bound."""
         from amqtt.broker import Broker as AmqttBroker
 
+        # amqtt's state machine library logs every transition at INFO.
+        logging.getLogger("transitions").setLevel(logging.WARNING)
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(
             target=self._loop.run_forever, name="amqtt-broker", daemon=True
@@ -297,9 +326,7 @@ class EmbeddedBroker:
     def __enter__(self) -> Self:
         return self if self.running else self.start()
 
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.stop()
 
 

@@ -27,7 +27,6 @@ import uuid
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Self
 
 import aiomqtt
@@ -117,11 +116,8 @@ class OperatorConfig:
         """aiomqtt's TLS settings, or None for plain TCP."""
         if self.tls_ca_file is None:
             return None
-        return aiomqtt.TLSParameters(
-            ca_certs=str(self.tls_ca_file),
-            certfile=None if self.tls_cert_file is None else str(self.tls_cert_file),
-            keyfile=None if self.tls_key_file is None else str(self.tls_key_file),
-        )
+        cert, key = (None if p is None else str(p) for p in (self.tls_cert_file, self.tls_key_file))
+        return aiomqtt.TLSParameters(ca_certs=str(self.tls_ca_file), certfile=cert, keyfile=key)
 
     def client(self) -> aiomqtt.Client:
         """An unconnected aiomqtt client with TCP_NODELAY and these credentials."""
@@ -142,7 +138,7 @@ class OperatorConfig:
 
 @dataclass(frozen=True, eq=False)
 class OperatorAnswer:
-    """One accepted reply. ``box`` is validated and clipped (x0, y0, x1, y1), None if not visible."""
+    """One accepted reply; ``box`` is validated and clipped (x0, y0, x1, y1), None if invisible."""
 
     request_id: str
     visible: bool
@@ -159,11 +155,7 @@ class OperatorAnswer:
 @dataclass
 class _Pending:
     future: asyncio.Future[OperatorAnswer]
-    step: int
-    azimuth_deg: float
-    frame_id: int
-    width: int
-    height: int
+    request: dict[str, Any]  # step, azimuth_deg, frame_id, width, height: copied to the answer
     started: float = field(default_factory=time.monotonic)
 
 
@@ -213,9 +205,8 @@ def parse_reply(payload: bytes) -> dict[str, Any]:
     if doc["visible"]:
         if box is None:
             raise ReplyError(f"{REJECT_BOX}: visible is true but there is no box")
-        if not isinstance(box, list) or len(box) != 4:
-            raise ReplyError(f"{REJECT_BOX}: box must be a list of four numbers, got {box!r}")
-        if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in box):
+        numbers = isinstance(box, list) and len(box) == 4
+        if not numbers or not all(type(v) in (int, float) for v in box):
             raise ReplyError(f"{REJECT_BOX}: box must be a list of four numbers, got {box!r}")
         if not all(math.isfinite(v) for v in box):
             raise ReplyError(f"{REJECT_BOX}: non-finite coordinate in {box!r}")
@@ -265,9 +256,7 @@ class OperatorChannel:
         log.info("operator channel on %s (mission %s)", self.config.topic_prefix, client.identifier)
         return self
 
-    async def __aexit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    async def __aexit__(self, *exc_info: object) -> None:
         if self._reader is not None:
             self._reader.cancel()
             with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
@@ -316,13 +305,9 @@ class OperatorChannel:
             "image_jpeg_b64": base64.b64encode(jpeg).decode("ascii"),
             "sent_at": time.time(),
         }
+        fields = ("step", "azimuth_deg", "frame_id", "width", "height")
         pending = _Pending(
-            asyncio.get_running_loop().create_future(),
-            int(step),
-            float(azimuth_deg),
-            int(frame_id),
-            int(width),
-            int(height),
+            asyncio.get_running_loop().create_future(), {k: message[k] for k in fields}
         )
         self._pending[request_id] = pending  # before publishing: a reply may beat the PUBACK
         timeout = self.config.timeout_s if timeout_s is None else timeout_s
@@ -333,7 +318,9 @@ class OperatorChannel:
                 )
                 return await pending.future
         except TimeoutError:
-            log.warning("operator request %s (step %d) timed out after %g s", request_id, step, timeout)
+            log.warning(
+                "operator request %s (step %d) timed out after %g s", request_id, step, timeout
+            )
             raise OperatorTimeout(request_id, timeout) from None
         except aiomqtt.MqttError as exc:
             raise OperatorError(f"publishing request {request_id} failed: {exc}") from exc
@@ -370,7 +357,8 @@ class OperatorChannel:
             box = None
             if doc["visible"]:
                 try:
-                    box = validate_box(doc["box"], pending.width, pending.height)
+                    size = pending.request["width"], pending.request["height"]
+                    box = validate_box(doc["box"], *size)
                 except BoxError as exc:
                     raise ReplyError(f"{REJECT_BOX}: {exc}") from exc
         except ReplyError as exc:
@@ -381,12 +369,8 @@ class OperatorChannel:
             visible=bool(doc["visible"]),
             box=box,
             latency_s=received - pending.started,
-            step=pending.step,
-            azimuth_deg=pending.azimuth_deg,
-            frame_id=pending.frame_id,
-            width=pending.width,
-            height=pending.height,
             operator=doc.get("operator"),
+            **pending.request,
         )
         pending.future.set_result(answer)
         self._finish(request_id, "answered")

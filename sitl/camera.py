@@ -1,14 +1,11 @@
-"""The simulated vehicle's camera: renders the procedural world from the vehicle's pose and serves
-it as MJPEG over HTTP, as a real drone's video link would.
+"""The simulated vehicle's camera: renders the world from the vehicle's pose and serves MJPEG
+over HTTP, as a real drone's video link would (the flight side reads it like a real camera).
 
-The flight side never imports this module; it reads ``/stream.mjpg`` (or ``/frame.jpg``) with the
-same client it uses for a real camera. Every frame carries an increasing ``X-Frame-Id`` so that
-the simulated operator (which does import ``sitl``) can look up the true subject box of exactly
-the frame the flight runner asked about, via :meth:`SimCamera.truth`.
-
-Geometry: the world's ENU origin is the subject's geodetic position; the vehicle's pose arrives
-geodetic (as MAVLink telemetry would give it) and is converted with pymap3d. The camera looks
-along compass heading ``yaw_deg + gimbal_yaw_deg`` and elevation ``gimbal_pitch_deg`` with no roll.
+Each frame carries an increasing ``X-Frame-Id``, so the simulated operator can look up the true
+subject box of exactly the frame the flight runner asked about (:meth:`SimCamera.truth`). The
+world's ENU origin is the subject's geodetic position; poses arrive geodetic, as MAVLink gives
+them, and are converted with pymap3d. The camera looks along compass heading
+``yaw_deg + gimbal_yaw_deg`` at elevation ``gimbal_pitch_deg``, with no roll.
 """
 
 from __future__ import annotations
@@ -41,7 +38,12 @@ BOUNDARY = "curiosityframe"
 
 
 class VehiclePose(Protocol):
-    """What the camera needs from the vehicle (``sitl.vehicle`` or any stand-in)."""
+    """What the camera needs from the vehicle (``sitl.vehicle`` or any stand-in).
+
+    ``yaw_deg`` is the nose's compass heading (0 north, 90 east), ``gimbal_pitch_deg`` negative
+    down, ``gimbal_yaw_deg`` relative to the nose, clockwise. The position may also be spelled
+    ``lat_deg``, ``lon_deg``, ``alt_amsl_m`` (sitl.vehicle.VehiclePose's names).
+    """
 
     @property
     def lat(self) -> float: ...
@@ -50,19 +52,20 @@ class VehiclePose(Protocol):
     @property
     def alt_amsl(self) -> float: ...
     @property
-    def yaw_deg(self) -> float:
-        """Compass heading of the nose: 0 north, 90 east."""
-        ...
-
+    def yaw_deg(self) -> float: ...
     @property
-    def gimbal_pitch_deg(self) -> float:
-        """Negative is down."""
-        ...
-
+    def gimbal_pitch_deg(self) -> float: ...
     @property
-    def gimbal_yaw_deg(self) -> float:
-        """Relative to the nose, clockwise positive."""
-        ...
+    def gimbal_yaw_deg(self) -> float: ...
+
+
+def _geodetic(pose: object) -> tuple[float, float, float]:
+    """(lat, lon, alt AMSL) under either spelling of the attribute names."""
+    names = (("lat", "lat_deg"), ("lon", "lon_deg"), ("alt_amsl", "alt_amsl_m"))
+    lat, lon, alt = (
+        float(getattr(pose, a) if hasattr(pose, a) else getattr(pose, b)) for a, b in names
+    )
+    return lat, lon, alt
 
 
 @dataclass(frozen=True)
@@ -142,18 +145,17 @@ def pose_to_view(
     pose: VehiclePose, config: SimCameraConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eye (ENU m), view direction and up vector of the camera on ``pose``."""
-    east, north, up = pymap3d.geodetic2enu(
-        pose.lat,
-        pose.lon,
-        pose.alt_amsl,
-        config.origin_lat,
-        config.origin_lon,
-        config.origin_alt_amsl,
-    )
-    eye = np.array([float(east), float(north), float(up)])
+    origin = (config.origin_lat, config.origin_lon, config.origin_alt_amsl)
+    east, north, up = pymap3d.geodetic2enu(*_geodetic(pose), *origin)
+    eye = np.array([east, north, up], dtype=np.float64)
     heading = pose.yaw_deg + pose.gimbal_yaw_deg
     pitch = max(-_MAX_PITCH_DEG, min(_MAX_PITCH_DEG, pose.gimbal_pitch_deg))
     return eye, view_direction(heading, pitch), camera_up(heading, pitch)
+
+
+def _box(row: np.ndarray) -> tuple[float, float, float, float] | None:
+    x0, y0, x1, y1 = (float(v) for v in row)
+    return None if math.isnan(x0) else (x0, y0, x1, y1)
 
 
 class SimCamera:
@@ -182,32 +184,29 @@ class SimCamera:
         self._server: http.server.ThreadingHTTPServer | None = None
         self._server_thread: threading.Thread | None = None
 
-    # -- rendering ------------------------------------------------------------------------
-
     def render_once(self) -> SimFrame:
         """Render, encode and publish one frame from the current pose; returns it."""
-        pose = self._pose_source()
-        eye, direction, _ = pose_to_view(pose, self.config)
-        target = eye + 100.0 * direction
-        fov, size = self.config.fov_deg, self.config.size
-        n = len(self.scene.objects)
-        with self._render_lock:
-            timestamp = time.time()
-            image, mask = self._full.render(eye, target, fov, size)
-            assert image is not None
-            boxes, counts = mask_boxes(mask, n)
-            fraction = 0.0
-            if counts[0]:  # the subject-only render is only needed when the subject is seen
-                _, solo = self._alone.render(eye, target, fov, size, rgb=False)
-                unoccluded = int((solo == 0).sum())
-                fraction = min(1.0, counts[0] / unoccluded) if unoccluded else 0.0
-        raw = None if np.isnan(boxes[0, 0]) else tuple(float(v) for v in boxes[0])
+        with self._render_lock:  # one frame at a time: ids, timestamps and "latest" stay in order
+            return self._render()
+
+    def _render(self) -> SimFrame:
+        timestamp = time.time()
+        eye, direction, _ = pose_to_view(self._pose_source(), self.config)
+        target, fov, size = eye + 100.0 * direction, self.config.fov_deg, self.config.size
+        image, mask = self._full.render(eye, target, fov, size)
+        assert image is not None
+        boxes, counts = mask_boxes(mask, len(self.scene.objects))
+        unoccluded = 0
+        if counts[0]:  # the subject-only render is only needed when the subject is seen
+            _, solo = self._alone.render(eye, target, fov, size, rgb=False)
+            unoccluded = int((solo == 0).sum())
+        fraction = min(1.0, counts[0] / unoccluded) if unoccluded else 0.0
+        raw = _box(boxes[0])
         shown = (
             raw is not None
             and fraction >= self.config.hidden_threshold
             and min(raw[2] - raw[0], raw[3] - raw[1]) >= self.config.min_box_px
         )
-        box = raw if shown else None
         ok, buf = cv2.imencode(
             ".jpg",
             cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
@@ -216,40 +215,32 @@ class SimCamera:
         if not ok:
             raise RuntimeError("JPEG encoding failed")
         with self._cond:
-            frame_id = self._next_id
-            self._next_id += 1
-            truth = FrameTruth(
-                frame_id,
-                timestamp,
-                box,  # type: ignore[arg-type]
-                fraction,
-                raw,  # type: ignore[arg-type]
-                (float(eye[0]), float(eye[1]), float(eye[2])),
-            )
-            self._truths[frame_id] = truth
+            fid, self._next_id = self._next_id, self._next_id + 1
+            eye_t = (float(eye[0]), float(eye[1]), float(eye[2]))
+            truth = FrameTruth(fid, timestamp, raw if shown else None, fraction, raw, eye_t)
+            self._truths[fid] = truth
             while len(self._truths) > self.config.truth_capacity:
                 self._truths.popitem(last=False)
-            frame = SimFrame(frame_id, timestamp, image, buf.tobytes(), truth)
-            self._latest = frame
+            self._latest = SimFrame(fid, timestamp, image, buf.tobytes(), truth)
             self._cond.notify_all()
-        return frame
+            return self._latest
 
     def _render_loop(self) -> None:
         period = 1.0 / self.config.fps
-        next_t = time.monotonic()
+        next_t, failures = time.monotonic(), 0
         while not self._stop.is_set():
             try:
                 self.render_once()
-            except Exception:  # a bad pose must not kill the video link; log and keep going
-                log.exception("sim camera: render failed")
+            except Exception:  # a bad pose must not kill the video link; log (sparsely), go on
+                failures += 1
+                if failures in (1, 10) or failures % 100 == 0:
+                    log.exception("sim camera: render failed (%d times)", failures)
             next_t += period
             delay = next_t - time.monotonic()
             if delay < 0:  # fell behind (busy CPU): drop the backlog rather than burst
                 next_t = time.monotonic()
                 delay = 0.0
             self._stop.wait(delay)
-
-    # -- what the simulated operator asks -------------------------------------------------
 
     def truth(self, frame_id: int) -> tuple[float, float, float, float] | None:
         """True subject box of frame ``frame_id``; None if hidden or the frame is unknown/old."""
@@ -268,18 +259,13 @@ class SimCamera:
 
     def wait_frame(self, after_id: int, timeout: float) -> SimFrame | None:
         """The latest frame once its id exceeds ``after_id``, or None after ``timeout`` s."""
-        with self._cond:
-            self._cond.wait_for(
-                lambda: (
-                    self._stop.is_set()
-                    or (self._latest is not None and self._latest.frame_id > after_id)
-                ),
-                timeout,
-            )
-            latest = self._latest
-        return latest if latest is not None and latest.frame_id > after_id else None
 
-    # -- serving ----------------------------------------------------------------------------
+        def fresh() -> bool:
+            return self._latest is not None and self._latest.frame_id > after_id
+
+        with self._cond:
+            self._cond.wait_for(lambda: fresh() or self._stop.is_set(), timeout)
+            return self._latest if fresh() else None
 
     @property
     def port(self) -> int:
@@ -305,20 +291,11 @@ class SimCamera:
             (self.config.host, self.config.port), _handler_for(self)
         )
         self._server.daemon_threads = True
-        self._server_thread = threading.Thread(
-            target=self._server.serve_forever, name="sim-camera-http", daemon=True
-        )
-        self._server_thread.start()
+        self._server_thread = _spawn(self._server.serve_forever, "sim-camera-http")
         if render:
-            self._thread = threading.Thread(
-                target=self._render_loop, name="sim-camera-render", daemon=True
-            )
-            self._thread.start()
+            self._thread = _spawn(self._render_loop, "sim-camera-render")
         log.info(
-            "sim camera serving %s at %.1f fps, %d px",
-            self.stream_url,
-            self.config.fps,
-            self.config.size,
+            "sim camera: %s, %.1f fps, %d px", self.stream_url, self.config.fps, self.config.size
         )
         return self
 
@@ -327,16 +304,14 @@ class SimCamera:
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
         if self._server is not None:
             self._server.shutdown()
             self._server.server_close()
             self._server = None
-        if self._server_thread is not None:
-            self._server_thread.join(timeout=5.0)
-            self._server_thread = None
+        for thread in (self._thread, self._server_thread):
+            if thread is not None:
+                thread.join(timeout=5.0)
+        self._thread = self._server_thread = None
 
     def close(self) -> None:
         """Stop and release the renderers."""
@@ -354,6 +329,12 @@ class SimCamera:
     @property
     def stopping(self) -> bool:
         return self._stop.is_set()
+
+
+def _spawn(target: Callable[[], None], name: str) -> threading.Thread:
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    thread.start()
+    return thread
 
 
 def _part_headers(frame: SimFrame) -> list[tuple[str, str]]:
