@@ -1,4 +1,4 @@
-"""Subcommands of the simulator: ``curiosity scene`` (and, later, ``curiosity sitl``)."""
+"""Subcommands of the simulator: ``curiosity scene`` and ``curiosity sitl``."""
 
 from __future__ import annotations
 
@@ -71,6 +71,62 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=non_negative_int, default=128, help="view side in pixels")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(run=run_scene, subparser=p)
+    register_sitl(sub)
+
+
+def register_sitl(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sitl",
+        help="run the simulated vehicle, camera, world and operator on loopback",
+        description="Run the kinematic MAVLink vehicle, the simulated MJPEG camera and (with "
+        "--mqtt-host) the simulated operator until SIGINT/SIGTERM; prints the connection "
+        "strings as one JSON line on stdout.",
+    )
+    p.add_argument("--seed", type=non_negative_int, default=0, help="scene seed")
+    p.add_argument("--gcs-port", type=positive_int, default=None, help="ground station UDP port")
+    p.add_argument("--camera-port", type=non_negative_int, default=0, help="MJPEG HTTP port")
+    p.add_argument("--mqtt-host", default=None, help="broker for the simulated operator")
+    p.add_argument("--mqtt-port", type=positive_int, default=1883)
+    p.add_argument("--mission-id", default="mission", help="operator topic namespace")
+    p.add_argument("--operator-latency", type=float, default=0.0, help="seconds per answer")
+    p.add_argument("--operator-silent", action="store_true", help="never answer (fault tests)")
+    p.add_argument(
+        "--operator-hostile",
+        default="",
+        metavar="V1,V2",
+        help="malformed replies to send before each real one (fault tests)",
+    )
+    p.add_argument("--clock-rate", type=float, default=1.0, help="sim seconds per wall second")
+    p.add_argument("--space-out", type=Path, default=None, help="write the exploration space")
+    p.add_argument("--subject-lat", type=float, default=37.4)
+    p.add_argument("--subject-lon", type=float, default=-122.0)
+    p.add_argument("--subject-alt", type=float, default=10.0, help="ground AMSL at the subject")
+    p.set_defaults(run=run_sitl, subparser=p)
+
+
+def run_sitl(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from sitl.service import SitlConfig, serve
+
+    if not args.clock_rate > 0:
+        parser.error("--clock-rate must be > 0")
+    return serve(
+        SitlConfig(
+            seed=args.seed,
+            subject_lat=args.subject_lat,
+            subject_lon=args.subject_lon,
+            subject_alt_amsl=args.subject_alt,
+            gcs_port=args.gcs_port,
+            camera_port=args.camera_port,
+            mqtt_host=args.mqtt_host,
+            mqtt_port=args.mqtt_port,
+            mission_id=args.mission_id,
+            operator_latency_s=args.operator_latency,
+            operator_silent=args.operator_silent,
+            operator_hostile=tuple(v for v in args.operator_hostile.split(",") if v),
+            clock_rate=args.clock_rate,
+            space_out=args.space_out,
+        )
+    )
 
 
 def run_scene(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

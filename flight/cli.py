@@ -1,0 +1,187 @@
+"""``curiosity fly``: fly the orbit mission against a vehicle, or against a SITL it starts."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import uuid
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+def _subject(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT_AMSL, got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise argparse.ArgumentTypeError(f"latitude/longitude out of range in {text!r}")
+    return lat, lon, alt
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.removeprefix("mqtt://").rpartition(":")
+    try:
+        return host or "127.0.0.1", int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "fly",
+        help="fly the curiosity orbit mission (MAVSDK), or a full SITL demo with --sitl",
+        description="Orbit the subject, train the onboard detector in flight and ask the "
+        "operator over MQTT when the policy says so; logs to DIR/flight.rrd and "
+        "DIR/summary.json. With --sitl, starts the simulator and a broker on loopback.",
+    )
+    p.add_argument("--sitl", action="store_true", help="start the simulator and fly it")
+    p.add_argument("--seed", type=int, default=0, help="SITL scene seed")
+    p.add_argument("--clock-rate", type=float, default=5.0, help="SITL sim seconds per wall s")
+    p.add_argument(
+        "--broker",
+        choices=("embedded", "mosquitto"),
+        default="embedded",
+        help="broker --sitl starts",
+    )
+    p.add_argument(
+        "--sitl-operator-silent",
+        action="store_true",
+        help="with --sitl: the simulated operator never answers (fault demo)",
+    )
+    p.add_argument(
+        "--sitl-operator-hostile",
+        default="",
+        metavar="V1,V2",
+        help="with --sitl: malformed replies the simulated operator sends first",
+    )
+    p.add_argument("--connect", help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
+    p.add_argument("--subject", type=_subject, help="orbit centre LAT,LON,ALT_AMSL")
+    p.add_argument("--camera", help="MJPEG stream URL")
+    p.add_argument("--mqtt", type=_host_port, help="operator broker HOST:PORT")
+    p.add_argument("--mqtt-user", default=None)
+    p.add_argument("--mqtt-password", default=None)
+    p.add_argument("--mqtt-ca", default=None, help="CA file: use TLS")
+    p.add_argument("--mission-id", default=None, help="operator topic namespace")
+    p.add_argument("--operator-timeout", type=float, default=10.0, help="seconds per request")
+    p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
+    p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
+    p.add_argument("--steps", type=int, default=12, help="agent steps T")
+    p.add_argument("--policy", default="orbit", help="agent|orbit|jumpN|random|histT|uncertainty")
+    p.add_argument("--checkpoint", default=None, help="agent checkpoint")
+    p.add_argument("--detector", default="fast", help="fast|naive|ssd300")
+    p.add_argument("--eval-space", type=Path, default=None, help="exploration space for AP")
+    p.add_argument("--max-radius", type=float, default=300.0, help="geofence radius from home")
+    p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.set_defaults(run=run_fly, subparser=p)
+
+
+def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
+    from agent.orbit import OrbitConfig
+    from flight.geofence import Geofence
+    from flight.mission import MissionConfig
+    from flight.operator import OperatorConfig
+
+    mission_id = args.mission_id or uuid.uuid4().hex[:12]
+    operator = None
+    if args.mqtt is not None:
+        operator = OperatorConfig(
+            host=args.mqtt[0],
+            port=args.mqtt[1],
+            mission_id=mission_id,
+            timeout_s=args.operator_timeout,
+            username=args.mqtt_user,
+            password=args.mqtt_password,
+            tls_ca_file=args.mqtt_ca,
+        )
+    values = dict(
+        connect=args.connect,
+        camera=args.camera,
+        subject=args.subject,
+        out=args.out,
+        orbit=OrbitConfig(distance_m=args.standoff, elevation_deg=args.elevation),
+        steps=args.steps,
+        policy=args.policy,
+        checkpoint=args.checkpoint,
+        detector=args.detector,
+        operator=operator,
+        eval_space=args.eval_space,
+        fence=Geofence(max_radius_m=args.max_radius, max_altitude_m=args.max_altitude),
+        mission_id=mission_id,
+    )
+    values.update(overrides)
+    return MissionConfig(**values)
+
+
+def fly(config: Any) -> dict[str, Any]:
+    """Fly one mission (blocking); returns the summary."""
+    from flight.mission import Mission
+
+    return asyncio.run(Mission(config).run())
+
+
+def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[str, Any]:
+    """Start a broker and the simulator, fly against them, stop both."""
+    from flight.broker import start_broker
+    from flight.sitl_process import SitlProcessConfig, running_sitl
+
+    args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
+    with start_broker(broker_kind or args.broker) as broker:  # type: ignore[attr-defined]
+        sitl_cfg = SitlProcessConfig(
+            seed=args.seed,
+            clock_rate=args.clock_rate,
+            mqtt=(broker.host, broker.port),
+            mission_id=args.mission_id,
+            space_out=args.out / "space",
+            log_path=args.out / "sitl.log",
+            operator_silent=args.sitl_operator_silent,
+            operator_hostile=tuple(v for v in args.sitl_operator_hostile.split(",") if v),
+        )
+        with running_sitl(sitl_cfg) as sitl:
+            info = sitl.info
+            args.mqtt = (broker.host, broker.port)
+            config = mission_config(
+                args,
+                connect=info["mavlink"],
+                camera=info["camera"],
+                subject=tuple(info["subject"]),
+                eval_space=Path(info["space"]),
+            )
+            return fly(config)
+
+
+def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from flight.geofence import GeofenceError
+    from flight.vehicle_link import LinkError
+
+    if args.steps < 1:
+        parser.error("--steps must be >= 1")
+    if args.policy == "oracle":
+        parser.error("--policy oracle needs the simulator's future views: not available in flight")
+    if not args.sitl:
+        missing = [n for n in ("connect", "subject", "camera") if getattr(args, n) is None]
+        if missing:
+            parser.error(f"without --sitl, --{' and --'.join(missing)} required")
+    try:
+        summary = fly_sitl(args) if args.sitl else fly(mission_config(args))
+    except GeofenceError as exc:
+        log.error("%s", exc)
+        print(f"refused: {exc}")
+        return 3
+    except LinkError as exc:
+        log.error("vehicle link failed: %s", exc)
+        return 4
+    except KeyboardInterrupt:
+        log.warning("interrupted: the vehicle was brought to a safe state (see summary.json)")
+        return 130
+    keep = {k: summary[k] for k in ("steps", "interactions", "training_rounds", "safe_state")}
+    print(json.dumps({"out": str(args.out), **keep, "faults": summary["faults"]}))
+    return 0
+
+
+__all__ = ["fly", "fly_sitl", "mission_config", "register"]

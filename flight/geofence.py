@@ -1,0 +1,101 @@
+"""Orbit geometry on the Earth and the pre-flight geofence.
+
+The orbit (agent.orbit) is defined in a local ENU frame centred on the subject; here its points
+become geodetic waypoints with pymap3d, and the geofence checks every point against a maximum
+horizontal distance and height from home before the vehicle is armed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pymap3d
+
+from agent.orbit import OrbitConfig
+
+log = logging.getLogger(__name__)
+
+
+class GeofenceError(ValueError):
+    """The planned orbit leaves the allowed volume: the mission is refused before arming."""
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """The volume the vehicle may fly in, relative to home."""
+
+    max_radius_m: float = 300.0
+    """Largest horizontal distance from home of any orbit point."""
+    max_altitude_m: float = 120.0
+    """Largest height above home of any orbit point (120 m: a common legal ceiling)."""
+    min_altitude_m: float = 5.0
+    """Smallest height above home of any orbit point (clear of people and obstacles)."""
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """One orbit point as a goto target."""
+
+    view: int
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    yaw_deg: float
+    """Compass heading that points the nose at the subject."""
+
+
+@dataclass(frozen=True)
+class GeoOrbit:
+    """The orbit around a subject at (lat, lon, alt AMSL)."""
+
+    subject_lat: float
+    subject_lon: float
+    subject_alt_amsl: float
+    orbit: OrbitConfig
+
+    def enu(self, view: int) -> np.ndarray:
+        """Camera position of ``view`` in the subject's ENU frame."""
+        return self.orbit.camera_position(view)
+
+    def waypoint(self, view: int) -> Waypoint:
+        e, n, u = self.enu(view)
+        lat, lon, alt = pymap3d.enu2geodetic(
+            e, n, u, self.subject_lat, self.subject_lon, self.subject_alt_amsl
+        )
+        return Waypoint(
+            view, float(lat), float(lon), float(alt), self.orbit.yaw_to_centre_deg(view)
+        )
+
+    def to_enu(self, lat: float, lon: float, alt: float) -> np.ndarray:
+        """A geodetic position in the subject's ENU frame."""
+        e, n, u = pymap3d.geodetic2enu(
+            lat, lon, alt, self.subject_lat, self.subject_lon, self.subject_alt_amsl
+        )
+        return np.array([e, n, u], dtype=np.float64)
+
+    def bearing_to_subject_deg(self, lat: float, lon: float) -> float:
+        """Compass heading from (lat, lon) to the subject."""
+        e, n, _ = self.to_enu(lat, lon, self.subject_alt_amsl)
+        return math.degrees(math.atan2(-e, -n)) % 360.0
+
+
+def check_geofence(orbit: GeoOrbit, home: tuple[float, float, float], fence: Geofence) -> None:
+    """Raise :class:`GeofenceError` naming the first orbit point outside ``fence``."""
+    for view in range(orbit.orbit.n_views):
+        wp = orbit.waypoint(view)
+        e, n, u = pymap3d.geodetic2enu(wp.lat_deg, wp.lon_deg, wp.alt_amsl_m, *home)
+        horizontal = math.hypot(e, n)
+        if horizontal > fence.max_radius_m:
+            raise GeofenceError(
+                f"geofence: orbit view {view} is {horizontal:.1f} m from home, more than the "
+                f"maximum radius {fence.max_radius_m:.1f} m"
+            )
+        if not fence.min_altitude_m <= u <= fence.max_altitude_m:
+            raise GeofenceError(
+                f"geofence: orbit view {view} is {u:.1f} m above home, outside "
+                f"[{fence.min_altitude_m:.1f}, {fence.max_altitude_m:.1f}] m"
+            )
+    log.info("geofence ok: %d orbit points within %s", orbit.orbit.n_views, fence)

@@ -1,0 +1,389 @@
+"""The mission: Algorithm 1 of the paper flown on a vehicle, one agent step at a time.
+
+Linear steps, each awaited with a timeout: connect and wait for health, check the geofence, arm,
+take off, fly to the first orbit point (yaw at the subject, gimbal at -theta); then per step grab
+a fresh frame, build the agent's state, choose an action and execute it (a move flies to the
+neighbouring orbit point while the previous view's training round runs in a worker thread; a
+request asks the operator over MQTT; stay trains), update the tracker, log everything. At the
+end, and from a ``finally`` on any error, Ctrl-C or lost link: hold, return and land.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+import uuid
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from agent.env import ACTION_NAMES, AGENT_SIZE, LEFT, REQUEST, RIGHT, STAY, draw_state
+from agent.orbit import OrbitConfig
+from flight import recording
+from flight.annotations import AnnotationLog
+from flight.camera import MjpegCamera
+from flight.geofence import Geofence, GeoOrbit, check_geofence
+from flight.operator import OperatorChannel, OperatorConfig, OperatorError, OperatorTimeout
+from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
+from trainee.detector import DETECTION_THRESHOLD, Detections
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """One flight."""
+
+    connect: str
+    """MAVSDK connection URL, e.g. ``udpin://127.0.0.1:14540``."""
+    camera: str
+    """MJPEG stream URL."""
+    subject: tuple[float, float, float]
+    """Orbit centre: latitude, longitude (deg), altitude AMSL (m)."""
+    out: Path
+    """Directory for flight.rrd, annotations/ and summary.json."""
+    orbit: OrbitConfig = field(default_factory=OrbitConfig)
+    steps: int = 12
+    policy: str = "orbit"
+    checkpoint: str | None = None
+    detector: str = "fast"
+    start_view: int = 0
+    operator: OperatorConfig | None = None
+    """None: no operator; requests then count as unanswered."""
+    eval_space: Path | None = None
+    """An exploration space (agent.coco) of this orbit: gives ground truth and AP to the log."""
+    fence: Geofence = field(default_factory=Geofence)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    frame_timeout_s: float = 5.0
+    mission_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+
+
+class Timings:
+    """Wall seconds per phase, per occurrence."""
+
+    def __init__(self) -> None:
+        self.samples: dict[str, list[float]] = defaultdict(list)
+
+    @contextlib.contextmanager
+    def phase(self, name: str) -> Any:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.samples[name].append(time.perf_counter() - t0)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        return {
+            k: {
+                "count": len(v),
+                "total_s": float(np.sum(v)),
+                "mean_s": float(np.mean(v)),
+                "max_s": float(np.max(v)),
+            }
+            for k, v in self.samples.items()
+            if v
+        }
+
+
+def _leaf(group: BaseExceptionGroup) -> BaseException:
+    """The first non-cancellation exception in a (nested) exception group."""
+    for exc in group.exceptions:
+        if isinstance(exc, BaseExceptionGroup):
+            return _leaf(exc)
+        if not isinstance(exc, asyncio.CancelledError):
+            return exc
+    return group.exceptions[0]
+
+
+class Mission:
+    """State of one flight; :meth:`run` flies it and returns the summary (also written)."""
+
+    def __init__(self, config: MissionConfig) -> None:
+        from agent.policies import make_policy
+        from trainee.factory import make_detector
+        from trainee.tracker import Tracker
+
+        self.config = config
+        if config.policy == "oracle":
+            raise ValueError("the oracle policy needs the simulator's future views: not in flight")
+        self.policy = make_policy(config.policy, checkpoint=config.checkpoint)
+        self.policy.reset(seed=0)
+        self.detector = make_detector(config.detector)
+        self.detector.reset(seed=0)
+        self.tracker = Tracker()
+        self.geo = GeoOrbit(*config.subject, config.orbit)
+        self.space = None
+        if config.eval_space is not None:
+            from agent.coco import read_space
+
+            self.space = read_space(config.eval_space)
+        self.view = config.start_view % config.orbit.n_views
+        self.tracked: np.ndarray | None = None
+        self.timings = Timings()
+        self.actions: list[str] = []
+        self.visited: list[dict[str, float]] = []
+        self.faults: list[str] = []
+        self.requests = self.accepted = self.training_rounds = 0
+        self.ap: float | None = None
+        self.ap_history: list[float] = []
+        self.safe_state = "not flown"
+        self.completed_steps = 0
+        self.rec: Any = None
+        self.annotations: AnnotationLog | None = None
+
+    # --- helpers ---
+
+    def _arrived(self, step: int, pose: Pose) -> None:
+        """Record where the vehicle reached view ``self.view``, in the subject's frame."""
+        e, n, u = self.geo.to_enu(pose.lat_deg, pose.lon_deg, pose.alt_amsl_m)
+        bearing = self.geo.bearing_to_subject_deg(pose.lat_deg, pose.lon_deg)
+        self.visited.append(
+            {
+                "step": step,
+                "view": self.view,
+                "east_m": float(e),
+                "north_m": float(n),
+                "radius_m": float(math.hypot(e, n)),
+                "height_m": float(u),
+                "heading_deg": pose.heading_deg,
+                "heading_error_deg": heading_error_deg(pose.heading_deg, bearing),
+            }
+        )
+
+    async def _train(self, image: np.ndarray, box: np.ndarray | None) -> None:
+        with self.timings.phase("training"):
+            await asyncio.to_thread(self.detector.training_round, image, box)
+        self.training_rounds += 1
+
+    async def _evaluate(self) -> None:
+        if self.space is None:
+            return
+        from trainee.metrics import average_precision
+
+        views = list(self.space.views)
+        with self.timings.phase("evaluation"):
+            dets = await asyncio.to_thread(self.detector.detect, views)
+        self.ap = float(average_precision(dets, self.space.boxes))
+        self.ap_history.append(self.ap)
+
+    def _state(self, image: np.ndarray, dets: Detections) -> dict[str, np.ndarray]:
+        view84 = cv2.resize(image, (AGENT_SIZE, AGENT_SIZE), interpolation=cv2.INTER_AREA)
+        state = draw_state(view84, self.tracked, dets, AGENT_SIZE / image.shape[1])
+        position = self.config.orbit.azimuth_deg(self.view) / 360.0
+        return {"image": state, "position": np.array([position], dtype=np.float32)}
+
+    def _info(self, step: int, trained: bool) -> dict[str, Any]:
+        return {
+            "P": self.ap if self.ap is not None else 0.0,
+            "u": 0,
+            "sum_u": self.requests,
+            "tracked_box": None if self.tracked is None else self.tracked.copy(),
+            "trained": trained,
+            "view": self.view,
+            "time": step,
+            "steps": step,
+        }
+
+    # --- the flight ---
+
+    async def _ask(self, channel: OperatorChannel | None, step: int, frame: Any) -> None:
+        """A request: the operator's box (or "not visible") trains the detector and the tracker."""
+        self.requests += 1
+        if channel is None:
+            self.faults.append(f"step {step}: request without an operator channel")
+            return
+        az = self.config.orbit.azimuth_deg(self.view)
+        try:
+            with self.timings.phase("request"):
+                answer = await channel.request(frame.image, step, az, frame.frame_id)
+        except OperatorTimeout as exc:
+            self.faults.append(f"step {step}: operator timeout ({exc})")
+            recording.log_event(self.rec, step, f"operator silent: {exc}", "WARN")
+            return
+        except OperatorError as exc:
+            self.faults.append(f"step {step}: operator error ({exc})")
+            recording.log_event(self.rec, step, f"operator error: {exc}", "ERROR")
+            return
+        assert self.annotations is not None
+        self.annotations.record(answer, frame.image)
+        self.accepted += 1
+        recording.log_event(
+            self.rec,
+            step,
+            f"operator: visible={answer.visible} box={answer.box} in {answer.latency_s:.2f} s",
+        )
+        await self._train(frame.image, answer.box)
+        if answer.box is None:
+            self.tracker.reset()
+        else:
+            self.tracker.init(frame.image, answer.box)
+        self.tracked = None if answer.box is None else np.asarray(answer.box, dtype=np.float64)
+
+    async def _move(self, link: VehicleLink, step: int, action: int, frame: Any) -> None:
+        """Fly to the neighbouring view; the previous view's training round runs meanwhile."""
+        self.view = self.config.orbit.neighbour(self.view, 1 if action == LEFT else -1)
+        wp = self.geo.waypoint(self.view)
+        async with asyncio.TaskGroup() as tg:
+            if self.tracked is not None:
+                tg.create_task(self._train(frame.image, self.tracked))
+            with self.timings.phase("moving"):
+                pose = await link.goto_and_wait(wp)
+        self._arrived(step, pose)
+
+    async def _step(
+        self,
+        link: VehicleLink,
+        cam: MjpegCamera,
+        channel: OperatorChannel | None,
+        step: int,
+        frame: Any,
+    ) -> Any:
+        cfg, t = self.config, self.timings
+        with t.phase("detection"):
+            dets = (await asyncio.to_thread(self.detector.detect, [frame.image]))[0]
+        shown = dets.above(DETECTION_THRESHOLD)
+        with t.phase("decision"):
+            action = int(self.policy.act(self._state(frame.image, shown), self._info(step, False)))
+        self.actions.append(ACTION_NAMES[action])
+        trained_before = self.training_rounds
+        if action == REQUEST:
+            await self._ask(channel, step, frame)
+        elif action in (LEFT, RIGHT):
+            await self._move(link, step, action, frame)
+        elif action == STAY and self.tracked is not None:
+            await self._train(frame.image, self.tracked)
+        trained = self.training_rounds > trained_before
+        if trained:
+            await self._evaluate()
+        with t.phase("frame_grab"):
+            nxt = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
+        with t.phase("tracker"):
+            box = self.tracker.update(nxt.image)
+            self.tracked = None if box is None else np.asarray(box, dtype=np.float64)
+        with t.phase("logging"):
+            self._log_step(link, step, frame, dets, action)
+        self.completed_steps = step + 1
+        return nxt
+
+    def _log_step(
+        self, link: VehicleLink, step: int, frame: Any, dets: Detections, action: int
+    ) -> None:
+        rec, h, w = self.rec, *frame.image.shape[:2]
+        gt = None if self.space is None else self.space.box(self._prev_view)
+        recording.log_frame(
+            rec,
+            step,
+            frame.received_at,
+            frame.jpeg_bytes(),
+            w,
+            h,
+            gt,
+            self._prev_tracked,
+            dets.above(DETECTION_THRESHOLD),
+        )
+        pose = link.pose
+        if pose is not None:
+            enu = self.geo.to_enu(pose.lat_deg, pose.lon_deg, pose.alt_amsl_m)
+            recording.log_vehicle(rec, step, enu, pose.heading_deg)
+        recording.log_event(rec, step, f"step {step}: {ACTION_NAMES[action]} -> view {self.view}")
+        values = {
+            "interactions": float(self.requests),
+            "confidence": float(dets.scores.max()) if len(dets) else 0.0,
+        }
+        if self.ap is not None:
+            values["ap"] = self.ap
+        recording.log_scalars(rec, step, **values)
+
+    async def _fly(self, link: VehicleLink, channel: OperatorChannel | None) -> None:
+        cfg = self.config
+        home = await link.wait_healthy()
+        check_geofence(self.geo, home, cfg.fence)
+        await link.arm_and_takeoff()
+        await link.set_gimbal_pitch(cfg.orbit.gimbal_pitch_deg)
+        with self.timings.phase("transit"):  # to the first orbit point, not an agent step
+            pose = await link.goto_and_wait(self.geo.waypoint(self.view))
+        self._arrived(-1, pose)
+        await self._evaluate()
+        async with MjpegCamera(cfg.camera) as cam:
+            frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
+            for step in range(cfg.steps):
+                self._prev_view, self._prev_tracked = self.view, self.tracked
+                frame = await self._step(link, cam, channel, step, frame)
+        self.safe_state = "mission complete"
+        await link.return_and_land()
+        self.safe_state = "returned and landed"
+
+    async def _with_link(self, channel: OperatorChannel | None) -> None:
+        link = VehicleLink(self.config.connect, self.config.link)
+        async with link, asyncio.TaskGroup() as tg:
+            watcher = tg.create_task(link.watch(), name="telemetry")
+            try:
+                await self._fly(link, channel)
+            except BaseException as exc:
+                self.faults.append(f"{type(exc).__name__}: {exc}")
+                raise
+            finally:
+                if self.safe_state != "returned and landed":
+                    self.safe_state = await asyncio.shield(link.make_safe())
+                self.final = {"armed": link.armed, "landed": getattr(link.landed, "name", None)}
+                watcher.cancel()
+
+    async def run(self) -> dict[str, Any]:
+        cfg = self.config
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        self.rec = recording.open_recording(cfg.out, cfg.mission_id)
+        self.annotations = AnnotationLog(cfg.out)  # DIR/annotations/
+        ring = [self.geo.enu(v) for v in range(cfg.orbit.n_views)]
+        recording.log_orbit(self.rec, ring, [0.0, 0.0, 0.0])
+        self._prev_view, self._prev_tracked = self.view, None
+        try:
+            if cfg.operator is None:
+                await self._with_link(None)
+            else:
+                async with OperatorChannel(cfg.operator) as channel:
+                    try:
+                        await self._with_link(channel)
+                    finally:
+                        self.rejected = list(channel.rejected)
+        except BaseExceptionGroup as group:  # the TaskGroup's: raise what actually happened
+            raise _leaf(group) from group
+        finally:
+            recording.close_recording(self.rec)
+            self.write_summary()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "mission_id": self.config.mission_id,
+            "policy": self.config.policy,
+            "steps": self.completed_steps,
+            "steps_planned": self.config.steps,
+            "actions": self.actions,
+            "interactions": self.requests,
+            "requests": self.requests,
+            "accepted_replies": self.accepted,
+            "rejected_replies": [list(r) for r in getattr(self, "rejected", [])],
+            "training_rounds": self.training_rounds,
+            "ap": self.ap_history,
+            "visited": self.visited,
+            "timings": self.timings.summary(),
+            "faults": self.faults,
+            "safe_state": self.safe_state,
+            "final": getattr(self, "final", None),
+            "fence": asdict(self.config.fence),
+        }
+
+    def write_summary(self) -> Path:
+        path = self.config.out / "summary.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.summary(), indent=2, default=str))
+        tmp.replace(path)
+        return path

@@ -1,0 +1,130 @@
+"""``curiosity sitl`` as a subprocess, for ``curiosity fly --sitl`` and the tests.
+
+The flight side never imports ``sitl``: it starts ``python -m curiosity_cli sitl ...``, reads the
+one JSON line of connection strings from its stdout, and talks to it over UDP, HTTP and MQTT.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import select
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SitlProcessConfig:
+    """How to start the simulator."""
+
+    seed: int = 0
+    clock_rate: float = 5.0
+    """Sim seconds per wall second (faster than the wall for demos and tests)."""
+    mqtt: tuple[str, int] | None = None
+    """Broker for the simulated operator (None: no operator)."""
+    mission_id: str = "mission"
+    space_out: Path | None = None
+    """Where the simulator writes the exploration space for AP."""
+    operator_silent: bool = False
+    operator_hostile: tuple[str, ...] = ()
+    """Malformed replies the simulated operator sends before each real one."""
+    log_path: Path | None = None
+    """The simulator's stderr (its log); None: discarded."""
+    start_timeout_s: float = 90.0
+    """For the JSON line (rendering the exploration space comes first)."""
+
+
+class SitlProcess:
+    """A running simulator: :attr:`info` holds its connection strings."""
+
+    def __init__(self, proc: subprocess.Popen[bytes], info: dict[str, Any]) -> None:
+        self.proc, self.info = proc, info
+
+    def kill(self) -> None:
+        """Kill it outright (fault tests: the vehicle vanishes mid-mission)."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """SIGTERM, then SIGKILL if it does not exit within ``timeout_s``."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("sitl did not stop on SIGTERM; killing it")
+                self.kill()
+
+
+def _command(cfg: SitlProcessConfig) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "curiosity_cli",
+        "sitl",
+        "--seed",
+        str(cfg.seed),
+        "--clock-rate",
+        str(cfg.clock_rate),
+        "--mission-id",
+        cfg.mission_id,
+    ]
+    if cfg.mqtt is not None:
+        cmd += ["--mqtt-host", cfg.mqtt[0], "--mqtt-port", str(cfg.mqtt[1])]
+    if cfg.space_out is not None:
+        cmd += ["--space-out", str(cfg.space_out)]
+    if cfg.operator_silent:
+        cmd.append("--operator-silent")
+    if cfg.operator_hostile:
+        cmd += ["--operator-hostile", ",".join(cfg.operator_hostile)]
+    return cmd
+
+
+def _read_line(proc: subprocess.Popen[bytes], timeout_s: float) -> bytes:
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    buf = b""
+    while not buf.endswith(b"\n"):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"sitl printed no connection line within {timeout_s:g} s")
+        ready, _, _ = select.select([proc.stdout], [], [], min(left, 0.5))
+        if ready:
+            chunk = proc.stdout.read1(4096)  # type: ignore[attr-defined]
+            if not chunk:
+                raise RuntimeError(f"sitl exited (status {proc.poll()}) before it was ready")
+            buf += chunk
+    return buf
+
+
+@contextlib.contextmanager
+def running_sitl(cfg: SitlProcessConfig) -> Iterator[SitlProcess]:
+    """Start the simulator, wait for its JSON line, stop it on exit."""
+    stderr: Any = subprocess.DEVNULL
+    if cfg.log_path is not None:
+        cfg.log_path.parent.mkdir(parents=True, exist_ok=True)
+        stderr = cfg.log_path.open("ab")
+    # Its own session: a Ctrl-C in the terminal reaches the runner only, which then still has a
+    # vehicle to bring home (the runner stops the simulator after landing).
+    proc = subprocess.Popen(
+        _command(cfg), stdout=subprocess.PIPE, stderr=stderr, start_new_session=True
+    )
+    sitl = SitlProcess(proc, {})
+    try:
+        sitl.info = json.loads(_read_line(proc, cfg.start_timeout_s).splitlines()[0])
+        log.info("sitl started (pid %d): %s", proc.pid, sitl.info)
+        yield sitl
+    finally:
+        sitl.stop()
+        if stderr is not subprocess.DEVNULL:
+            stderr.close()

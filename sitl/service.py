@@ -1,0 +1,190 @@
+"""``curiosity sitl``: the simulated vehicle, camera, world and operator on loopback, standalone.
+
+The world's ENU origin is the subject's ground position; the vehicle's home lies ``home_offset_m``
+south of it on the same flat ground. What a runner needs to fly it is printed as one JSON line
+on stdout (MAVLink URL, MJPEG URL, the orbit centre as lat, lon, alt AMSL, and the exploration
+space directory when one was written); the service then runs until SIGINT or SIGTERM.
+
+The orbit centre reported as ``subject`` is the scene's perturbed aim point (the centre the
+exploration space's views circle), so views flown around it match the space used for AP.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import pymap3d
+
+from agent.orbit import OrbitConfig
+from sitl.camera import SimCamera, SimCameraConfig
+from sitl.mavlink_vehicle import MavlinkVehicle
+from sitl.operator import SimulatedOperator, SimulatedOperatorConfig
+from sitl.vehicle import VehicleConfig
+from sitl.world import SceneConfig, generate_scene
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    """One standalone simulation."""
+
+    seed: int = 0
+    """Scene seed (the same seed draws the same world as ``curiosity scene``)."""
+    subject_lat: float = 37.4
+    subject_lon: float = -122.0
+    subject_alt_amsl: float = 10.0
+    """Ground altitude at the subject (the ground is flat: home is at the same height)."""
+    home_offset_m: float = 80.0
+    """Distance of the vehicle's home south of the subject."""
+    gcs_port: int | None = None
+    """UDP port the ground station listens on (None: a free one)."""
+    camera_port: int = 0
+    """HTTP port of the MJPEG stream (0: a free one)."""
+    camera_size: int = 128
+    camera_fps: float = 10.0
+    mqtt_host: str | None = None
+    """Broker of the simulated operator; None runs no operator."""
+    mqtt_port: int = 1883
+    mission_id: str = "mission"
+    operator_latency_s: float = 0.0
+    operator_silent: bool = False
+    """Connect the operator but never answer (refusal rate 1): for fault tests."""
+    operator_hostile: tuple[str, ...] = ()
+    """Malformed replies (sitl.operator.HOSTILE_VARIANTS) sent before each real one."""
+    clock_rate: float = 1.0
+    """Sim seconds per wall second."""
+    gcs_timeout_s: float = 3.0
+    """Wall seconds without a ground-station heartbeat before the failsafe."""
+    space_out: Path | None = None
+    """Write the scene's exploration space (agent.coco format) here, for AP in the runner."""
+
+
+def home_position(config: SitlConfig) -> tuple[float, float, float]:
+    """Geodetic home: ``home_offset_m`` south of the subject, on the ground."""
+    lat, lon, alt = pymap3d.enu2geodetic(
+        0.0,
+        -config.home_offset_m,
+        0.0,
+        config.subject_lat,
+        config.subject_lon,
+        config.subject_alt_amsl,
+    )
+    return float(lat), float(lon), float(alt)
+
+
+class SitlService:
+    """Starts the parts in :meth:`start`, stops them in :meth:`stop` (threads; the operator is
+    an asyncio task run by :meth:`run`)."""
+
+    def __init__(self, config: SitlConfig) -> None:
+        self.config = config
+        self.scene_config = SceneConfig(image_size=config.camera_size)
+        self.scene = generate_scene(self.scene_config, config.seed)
+        lat, lon, alt = home_position(config)
+        self.vehicle_config = VehicleConfig(
+            home_lat_deg=lat,
+            home_lon_deg=lon,
+            home_alt_amsl_m=alt,
+            clock_rate=config.clock_rate,
+            gcs_timeout_s=config.gcs_timeout_s,
+        )
+        self.vehicle = MavlinkVehicle(self.vehicle_config, gcs_port=config.gcs_port)
+        cam_cfg = SimCameraConfig(
+            origin_lat=config.subject_lat,
+            origin_lon=config.subject_lon,
+            origin_alt_amsl=config.subject_alt_amsl,
+            size=config.camera_size,
+            fps=config.camera_fps,
+            port=config.camera_port,
+        )
+        self.camera = SimCamera(self.scene, cam_cfg, self.vehicle.pose)
+
+    def orbit_centre(self) -> tuple[float, float, float]:
+        """Geodetic position of the scene's orbit centre (what the runner flies around)."""
+        c, cfg = self.scene.centre, self.config
+        lat, lon, alt = pymap3d.enu2geodetic(
+            c[0], c[1], c[2], cfg.subject_lat, cfg.subject_lon, cfg.subject_alt_amsl
+        )
+        return float(lat), float(lon), float(alt)
+
+    def write_space(self) -> Path | None:
+        """Render the exploration space of this scene into ``space_out`` (if asked)."""
+        if self.config.space_out is None:
+            return None
+        from agent.coco import write_space
+        from sitl.scene import render_space
+
+        orbit = OrbitConfig()
+        space = render_space(replace(self.scene_config, orbit=orbit), self.config.seed)
+        write_space(space, self.config.space_out)
+        return self.config.space_out
+
+    def start(self) -> dict[str, Any]:
+        """Start vehicle and camera; returns the connection strings."""
+        space = self.write_space()
+        self.vehicle.start()
+        self.camera.start()
+        info = {
+            "mavlink": self.vehicle.connection_url,
+            "camera": self.camera.stream_url,
+            "subject": list(self.orbit_centre()),
+            "home": list(home_position(self.config)),
+            "space": None if space is None else str(space),
+            "mission_id": self.config.mission_id,
+        }
+        log.info("sitl seed %d running: %s", self.config.seed, info)
+        return info
+
+    def stop(self) -> None:
+        self.camera.stop()
+        self.vehicle.stop()
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Run the simulated operator (if a broker is given) until ``stop`` is set."""
+        cfg = self.config
+        if cfg.mqtt_host is None:
+            await stop.wait()
+            return
+        op_cfg = SimulatedOperatorConfig(
+            host=cfg.mqtt_host,
+            port=cfg.mqtt_port,
+            mission_id=cfg.mission_id,
+            latency_s=cfg.operator_latency_s,
+            refusal_rate=1.0 if cfg.operator_silent else 0.0,
+            seed=cfg.seed,
+            hostile=cfg.operator_hostile,
+        )
+        async with SimulatedOperator(op_cfg, self.camera.truth):
+            await stop.wait()
+
+
+async def _serve(service: SitlService) -> None:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await service.run(stop)
+
+
+def serve(config: SitlConfig) -> int:
+    """Start everything, print the JSON line, run until a signal; the CLI's body."""
+    service = SitlService(config)
+    try:
+        info = service.start()
+        sys.stdout.write(json.dumps(info) + "\n")
+        sys.stdout.flush()
+        asyncio.run(_serve(service))
+    finally:
+        with contextlib.suppress(Exception):
+            service.stop()
+    log.info("sitl stopped")
+    return 0

@@ -1,0 +1,251 @@
+"""The flight runner end to end: real MAVSDK, the SITL as a subprocess over UDP/HTTP, real brokers.
+
+Each test flies ``curiosity fly --sitl``'s code path (the simulator started as
+``python -m curiosity_cli sitl``) with the sim clock faster than the wall. One flight uses the
+embedded broker (amqtt), the silent-operator flight a mosquitto subprocess.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import pytest
+import rerun as rr
+
+from agent.orbit import OrbitConfig
+from curiosity_cli import build_parser, main
+from flight.broker import MosquittoBroker
+from flight.cli import fly_sitl, mission_config
+from flight.mission import Mission
+from flight.sitl_process import SitlProcessConfig, running_sitl
+from flight.vehicle_link import LinkConfig, LinkError
+
+ORBIT = OrbitConfig()
+
+
+def _args(out: Path, *extra: str) -> Any:
+    return build_parser().parse_args(["fly", "--sitl", "--out", str(out), *extra])
+
+
+def _steps_per_entity(path: Path) -> dict[str, list[int]]:
+    steps: dict[str, list[int]] = defaultdict(list)
+    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        if "step" in batch.schema.names:
+            steps[chunk.entity_path] += batch.column("step").to_pylist()
+    return {k: sorted(v) for k, v in steps.items()}
+
+
+def _answers(out: Path) -> list[dict[str, Any]]:
+    path = out / "annotations" / "answers.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _check_orbit(summary: dict[str, Any]) -> None:
+    """Orbit points visited in order, on the ring, facing the subject."""
+    visited = summary["visited"]
+    assert visited[0]["step"] == -1 and visited[0]["view"] == 0
+    moves = [a for a in summary["actions"] if a in ("left", "right")]
+    assert len(visited) == 1 + len(moves)
+    for before, after, move in zip(visited[:-1], visited[1:], moves, strict=True):
+        assert after["view"] == ORBIT.neighbour(before["view"], 1 if move == "left" else -1)
+    for v in visited:
+        assert abs(v["radius_m"] - ORBIT.radius_m) <= 1.5, v
+        assert abs(v["height_m"] - ORBIT.height_m) <= 1.5, v
+        assert v["heading_error_deg"] <= 5.0, v
+
+
+def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
+    out = tmp_path / "flight"
+    args = _args(out, "--steps", "12", "--policy", "jump7", "--seed", "1", "--clock-rate", "8")
+    summary = fly_sitl(args, "embedded")
+    assert summary == json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 12 and len(summary["actions"]) == 12
+    assert summary["faults"] == []
+    assert summary["requests"] == summary["interactions"] == summary["actions"].count("request")
+    assert summary["interactions"] >= 1
+    answers = _answers(out)
+    assert len(answers) == summary["accepted_replies"] == summary["interactions"]
+    assert len(list((out / "annotations" / "images").iterdir())) == len(answers)
+    assert summary["safe_state"] == "returned and landed"
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    _check_orbit(summary)
+    assert summary["training_rounds"] >= 1 and len(summary["ap"]) >= 2
+    for phase in ("decision", "tracker", "frame_grab", "logging", "moving", "training"):
+        assert summary["timings"][phase]["count"] >= 1, phase
+    steps = _steps_per_entity(out / "flight.rrd")
+    for entity in (
+        "/camera/image",
+        "/camera/image/truth",
+        "/camera/image/track",
+        "/camera/image/detections",
+        "/world/vehicle",
+        "/metrics/interactions",
+    ):
+        assert steps[entity] == list(range(12)), entity
+    assert "/metrics/ap" in steps
+
+
+@pytest.mark.skipif(not MosquittoBroker.available(), reason="mosquitto not installed")
+def test_silent_operator_times_out_and_mission_continues(tmp_path: Path) -> None:
+    out = tmp_path / "silent"
+    args = _args(
+        out,
+        "--steps",
+        "3",
+        "--policy",
+        "jump7",
+        "--clock-rate",
+        "8",
+        "--sitl-operator-silent",
+        "--operator-timeout",
+        "1.0",
+    )
+    summary = fly_sitl(args, "mosquitto")
+    assert summary["actions"][0] == "request" and summary["steps"] == 3
+    assert summary["requests"] == summary["interactions"] == 1
+    assert summary["accepted_replies"] == 0 and _answers(out) == []
+    assert any("operator timeout" in f for f in summary["faults"])
+    assert summary["safe_state"] == "returned and landed"
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    _check_orbit(summary)
+
+
+def test_geofence_refuses_before_arming(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "fence"
+    status = main(
+        [
+            "fly",
+            "--sitl",
+            "--clock-rate",
+            "8",
+            "--max-radius",
+            "100",
+            "--steps",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
+    assert status == 3
+    assert "geofence" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["actions"] == [] and summary["visited"] == []
+    assert summary["safe_state"] == "on ground"
+    assert summary["final"]["armed"] is False
+    assert any("GeofenceError" in f for f in summary["faults"])
+
+
+def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    cfg = SitlProcessConfig(seed=2, clock_rate=8.0, space_out=out / "space")
+    with running_sitl(cfg) as sitl:
+        info = sitl.info
+        args = _args(out, "--steps", "30", "--policy", "orbit")
+        config = mission_config(
+            args,
+            connect=info["mavlink"],
+            camera=info["camera"],
+            subject=tuple(info["subject"]),
+            eval_space=Path(info["space"]),
+            frame_timeout_s=2.0,
+            link=LinkConfig(command_timeout_s=1.0, link_timeout_s=1.5),
+        )
+        mission = Mission(config)
+
+        async def fly_and_kill() -> None:
+            async def killer() -> None:
+                while mission.completed_steps < 3:
+                    await asyncio.sleep(0.05)
+                sitl.kill()
+
+            kill = asyncio.create_task(killer())
+            try:
+                await asyncio.wait_for(mission.run(), 60.0)
+            finally:
+                kill.cancel()
+
+        with pytest.raises((LinkError, TimeoutError)):
+            asyncio.run(fly_and_kill())
+    summary = json.loads((out / "summary.json").read_text())
+    assert 3 <= summary["steps"] < 30
+    assert summary["faults"] and summary["safe_state"].startswith("failsafe")
+    steps = _steps_per_entity(out / "flight.rrd")
+    assert steps["/camera/image"] == list(range(summary["steps"]))
+    assert not math.isnan(summary["visited"][-1]["radius_m"])
+
+
+def test_ctrl_c_returns_and_lands(tmp_path: Path) -> None:
+    out = tmp_path / "interrupted"
+    cmd = [
+        sys.executable,
+        "-m",
+        "curiosity_cli",
+        "fly",
+        "--sitl",
+        "--clock-rate",
+        "8",
+        "--steps",
+        "30",
+        "--policy",
+        "orbit",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    flying = threading.Event()
+
+    def drain() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if "camera" in line and "connected" in line:
+                flying.set()
+
+    threading.Thread(target=drain, daemon=True).start()
+    try:
+        assert flying.wait(40.0), "the runner never reached the orbit"
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=45.0) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert 1 <= summary["steps"] < 30
+    assert summary["safe_state"] == "returned and landed"
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    steps = _steps_per_entity(out / "flight.rrd")
+    assert steps["/camera/image"] == list(range(summary["steps"]))
+
+
+def test_hostile_replies_are_rejected_never_trained_on(tmp_path: Path) -> None:
+    out = tmp_path / "hostile"
+    bad = "bad_json,nan,outside,unknown_id,negative_size,duplicate"
+    args = _args(
+        out,
+        "--steps",
+        "2",
+        "--policy",
+        "jump7",
+        "--clock-rate",
+        "8",
+        "--sitl-operator-hostile",
+        bad,
+    )
+    summary = fly_sitl(args, "embedded")
+    assert summary["requests"] == summary["interactions"] == 1
+    assert summary["accepted_replies"] == 1 and len(_answers(out)) == 1
+    assert len(summary["rejected_replies"]) >= 5
+    assert summary["safe_state"] == "returned and landed"
