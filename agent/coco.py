@@ -37,6 +37,19 @@ def view_file_name(view: int) -> str:
     return f"{IMAGE_DIR}/view_{view:02d}.png"
 
 
+def coco_annotation(annotation_id: int, image_id: int, box: np.ndarray) -> dict[str, Any]:
+    """The COCO annotation of the subject's xyxy ``box`` in image ``image_id``."""
+    bbox = [round(v, 3) for v in xyxy_to_xywh(box)]
+    return {
+        "id": annotation_id,
+        "image_id": image_id,
+        "category_id": CATEGORY["id"],
+        "bbox": bbox,
+        "area": round(bbox[2] * bbox[3], 3),
+        "iscrowd": 0,
+    }
+
+
 def coco_document(space: ExplorationSpace, file_names: list[str]) -> dict[str, Any]:
     """The COCO dictionary of a space whose images are (or will be) at ``file_names``."""
     height, width = space.image_size
@@ -55,17 +68,7 @@ def coco_document(space: ExplorationSpace, file_names: list[str]) -> dict[str, A
         )
         box = space.box(i)
         if box is not None:
-            bbox = [round(v, 3) for v in xyxy_to_xywh(box)]
-            annotations.append(
-                {
-                    "id": len(annotations) + 1,
-                    "image_id": i + 1,
-                    "category_id": CATEGORY["id"],
-                    "bbox": bbox,
-                    "area": round(bbox[2] * bbox[3], 3),
-                    "iscrowd": 0,
-                }
-            )
+            annotations.append(coco_annotation(len(annotations) + 1, i + 1, box))
     return {
         "info": {"description": "Curiosity exploration space", **space.metadata},
         "images": images,

@@ -31,8 +31,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from agent.coco import CATEGORY, coco_annotation
 from flight.operator import OperatorAnswer
-from trainee.boxes import validate_box, xywh_to_xyxy, xyxy_to_xywh
+from trainee.boxes import validate_box, xywh_to_xyxy
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +41,6 @@ SUBDIR = "annotations"
 ANSWERS = "answers.jsonl"
 ANNOTATIONS = "annotations.json"
 IMAGE_DIR = "images"
-CATEGORY = {"id": 1, "name": "subject", "supercategory": "object"}  # as agent/coco.py
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -155,17 +155,8 @@ class AnnotationLog:
                 }
             )
             if entry["visible"]:
-                bbox = [round(v, 3) for v in xyxy_to_xywh(np.asarray(entry["box"]))]
-                annotations.append(
-                    {
-                        "id": len(annotations) + 1,
-                        "image_id": k + 1,
-                        "category_id": CATEGORY["id"],
-                        "bbox": bbox,
-                        "area": round(bbox[2] * bbox[3], 3),
-                        "iscrowd": 0,
-                    }
-                )
+                box = np.asarray(entry["box"])
+                annotations.append(coco_annotation(len(annotations) + 1, k + 1, box))
         return {
             "info": {"description": "Curiosity operator annotations", **self.info},
             "images": images,
