@@ -328,7 +328,9 @@ class Mission:
             try:
                 await self._fly(link, channel)
             except BaseException as exc:
-                self.faults.append(f"{type(exc).__name__}: {exc}")
+                # a move's TaskGroup wraps the real fault (e.g. LinkLost): record that one
+                cause = _leaf(exc) if isinstance(exc, BaseExceptionGroup) else exc
+                self.faults.append(f"{type(cause).__name__}: {cause}")
                 raise
             finally:
                 if self.safe_state != "returned and landed":

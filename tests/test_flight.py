@@ -24,11 +24,11 @@ import rerun as rr
 
 from agent.orbit import OrbitConfig
 from curiosity_cli import build_parser, main
-from flight.broker import MosquittoBroker
+from flight.broker import MosquittoBroker, start_broker
 from flight.cli import fly_sitl, mission_config
 from flight.mission import Mission
 from flight.sitl_process import SitlProcessConfig, running_sitl
-from flight.vehicle_link import LinkConfig, LinkError
+from flight.vehicle_link import LinkConfig, LinkError, LinkLost, VehicleLink
 
 ORBIT = OrbitConfig()
 
@@ -185,6 +185,104 @@ def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path) -> None:
     steps = _steps_per_entity(out / "flight.rrd")
     assert steps["/camera/image"] == list(range(summary["steps"]))
     assert not math.isnan(summary["visited"][-1]["radius_m"])
+
+
+def test_telemetry_stops_mid_mission_detected_and_ends_safely(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The SITL freezes (SIGSTOP) while the vehicle flies to a view: no telemetry, process alive.
+
+    The runner must notice within about ``link_timeout_s``, record LinkLost, attempt a safe state
+    and stop; the SITL is resumed (SIGCONT) once the loss is noticed. The recording and the
+    annotations up to then stay intact.
+    """
+    out = tmp_path / "frozen"
+    link_timeout_s = 1.5
+    waiting = asyncio.Event()
+    until = VehicleLink._until
+
+    async def spy(self: VehicleLink, pred: Any, timeout: float, what: str) -> None:
+        if what.startswith("arrival") and mission.completed_steps >= 3:
+            waiting.set()  # the goto was acknowledged: freeze during the wait for arrival
+        await until(self, pred, timeout, what)
+
+    fresh_pose = VehicleLink.fresh_pose
+    detected_at: list[float] = []
+
+    def fresh_spy(self: VehicleLink) -> Any:
+        try:
+            return fresh_pose(self)
+        except LinkLost:
+            detected_at.append(time.monotonic())
+            raise
+
+    monkeypatch.setattr(VehicleLink, "_until", spy)
+    monkeypatch.setattr(VehicleLink, "fresh_pose", fresh_spy)
+    with start_broker("embedded") as broker:
+        cfg = SitlProcessConfig(
+            seed=1,
+            clock_rate=8.0,
+            mqtt=(broker.host, broker.port),
+            mission_id="frozen",
+            space_out=out / "space",
+        )
+        with running_sitl(cfg) as sitl:
+            info = sitl.info
+            args = _args(out, "--steps", "30", "--policy", "jump7", "--mission-id", "frozen")
+            args.mqtt = (broker.host, broker.port)
+            config = mission_config(
+                args,
+                connect=info["mavlink"],
+                camera=info["camera"],
+                subject=tuple(info["subject"]),
+                eval_space=Path(info["space"]),
+                frame_timeout_s=5.0,
+                link=LinkConfig(command_timeout_s=1.0, link_timeout_s=link_timeout_s),
+            )
+            mission = Mission(config)
+            frozen_at: list[float] = []
+
+            async def fly_and_freeze() -> None:
+                async def freezer() -> None:
+                    await waiting.wait()
+                    sitl.proc.send_signal(signal.SIGSTOP)
+                    frozen_at.append(time.monotonic())
+                    try:
+                        while not detected_at:  # the runner noticed: let the vehicle go on
+                            await asyncio.sleep(0.02)
+                    finally:
+                        sitl.proc.send_signal(signal.SIGCONT)
+
+                freeze = asyncio.create_task(freezer())
+                try:
+                    await asyncio.wait_for(mission.run(), 60.0)
+                finally:
+                    await asyncio.wait([freeze], timeout=1.0)
+                    freeze.cancel()
+
+            try:
+                with pytest.raises(LinkLost):
+                    asyncio.run(fly_and_freeze())
+            finally:
+                if sitl.proc.poll() is None:
+                    sitl.proc.send_signal(signal.SIGCONT)
+            assert sitl.proc.poll() is None, "the frozen SITL should have stayed alive"
+    assert frozen_at and detected_at
+    assert detected_at[0] - frozen_at[0] <= link_timeout_s + 1.5
+    summary = json.loads((out / "summary.json").read_text())
+    assert 3 <= summary["steps"] < 30
+    assert any(f.startswith("LinkLost: no telemetry") for f in summary["faults"]), summary["faults"]
+    # Either the runner left it to the vehicle's failsafe, or telemetry was back (SIGCONT) by
+    # the time it tried to make safe and it brought the vehicle home itself.
+    if summary["safe_state"] == "returned and landed":
+        assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    else:
+        assert summary["safe_state"].startswith("failsafe (link lost"), summary["safe_state"]
+    steps = _steps_per_entity(out / "flight.rrd")
+    assert steps["/camera/image"] == list(range(summary["steps"]))
+    answers = _answers(out)
+    assert summary["accepted_replies"] >= 1 and len(answers) == summary["accepted_replies"]
+    assert len(list((out / "annotations" / "images").iterdir())) == len(answers)
 
 
 def test_ctrl_c_returns_and_lands(tmp_path: Path) -> None:
