@@ -118,6 +118,18 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
     return MissionConfig(**values)
 
 
+def sitl_mission_config(args: argparse.Namespace, info: dict, **overrides: Any) -> Any:
+    """The mission against a running ``curiosity sitl``, from the JSON line it printed."""
+    return mission_config(
+        args,
+        connect=info["mavlink"],
+        camera=info["camera"],
+        subject=tuple(info["subject"]),
+        eval_space=Path(info["space"]),
+        **overrides,
+    )
+
+
 def fly(config: Any) -> dict[str, Any]:
     """Fly one mission (blocking); returns the summary."""
     from flight.mission import Mission
@@ -145,14 +157,7 @@ def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[s
         with running_sitl(sitl_cfg) as sitl:
             info = sitl.info
             args.mqtt = (broker.host, broker.port)
-            config = mission_config(
-                args,
-                connect=info["mavlink"],
-                camera=info["camera"],
-                subject=tuple(info["subject"]),
-                eval_space=Path(info["space"]),
-            )
-            return fly(config)
+            return fly(sitl_mission_config(args, info))
 
 
 def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

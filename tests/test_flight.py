@@ -25,7 +25,7 @@ import rerun as rr
 from agent.orbit import OrbitConfig
 from curiosity_cli import build_parser, main
 from flight.broker import MosquittoBroker, start_broker
-from flight.cli import fly_sitl, mission_config
+from flight.cli import fly_sitl, sitl_mission_config
 from flight.mission import Mission
 from flight.sitl_process import SitlProcessConfig, running_sitl
 from flight.vehicle_link import LinkConfig, LinkError, LinkLost, VehicleLink
@@ -154,12 +154,9 @@ def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path) -> None:
     with running_sitl(cfg) as sitl:
         info = sitl.info
         args = _args(out, "--steps", "30", "--policy", "orbit")
-        config = mission_config(
+        config = sitl_mission_config(
             args,
-            connect=info["mavlink"],
-            camera=info["camera"],
-            subject=tuple(info["subject"]),
-            eval_space=Path(info["space"]),
+            info,
             frame_timeout_s=2.0,
             link=LinkConfig(command_timeout_s=1.0, link_timeout_s=1.5),
         )
@@ -230,12 +227,9 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
             info = sitl.info
             args = _args(out, "--steps", "30", "--policy", "jump7", "--mission-id", "frozen")
             args.mqtt = (broker.host, broker.port)
-            config = mission_config(
+            config = sitl_mission_config(
                 args,
-                connect=info["mavlink"],
-                camera=info["camera"],
-                subject=tuple(info["subject"]),
-                eval_space=Path(info["space"]),
+                info,
                 frame_timeout_s=5.0,
                 link=LinkConfig(command_timeout_s=1.0, link_timeout_s=link_timeout_s),
             )
