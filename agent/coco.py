@@ -5,8 +5,11 @@ Layout of a scene directory::
     DIR/annotations.json   COCO: one image per view, at most one "subject" box per image
     DIR/images/view_NN.png the views (any format OpenCV reads; PNG keeps simulation lossless)
 
-Each COCO image carries two extra fields, ``azimuth_deg`` and ``visible_fraction`` (null when
-unknown, as for real imagery). ``info`` holds the scene's metadata. Reading validates everything
+Each COCO image carries extra fields: ``azimuth_deg``, ``visible_fraction`` (null when unknown,
+as for real imagery) and ``annotated`` (absent means true). A surveyed orbit is written with
+``annotated: false`` on every view until the operator has answered for it (``set_annotation``),
+because "no box" must mean "the operator saw no subject", never "nobody looked yet". ``info``
+holds the scene's metadata. Reading validates everything
 and names the file and field at fault, because a recording is usually made once, in the field,
 and a silent misread would corrupt every evaluation run on it.
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +54,12 @@ def coco_annotation(annotation_id: int, image_id: int, box: np.ndarray) -> dict[
     }
 
 
-def coco_document(space: ExplorationSpace, file_names: list[str]) -> dict[str, Any]:
-    """The COCO dictionary of a space whose images are (or will be) at ``file_names``."""
+def coco_document(
+    space: ExplorationSpace, file_names: list[str], annotated: bool = True
+) -> dict[str, Any]:
+    """The COCO dictionary of a space whose images are (or will be) at ``file_names``.
+
+    ``annotated=False`` marks every view as not yet looked at (a fresh survey)."""
     height, width = space.image_size
     images, annotations = [], []
     for i in range(space.n_views):
@@ -64,6 +72,7 @@ def coco_document(space: ExplorationSpace, file_names: list[str]) -> dict[str, A
                 "height": height,
                 "azimuth_deg": float(space.azimuths_deg[i]),
                 "visible_fraction": None if math.isnan(vis) else round(vis, 6),
+                "annotated": annotated,
             }
         )
         box = space.box(i)
@@ -77,8 +86,20 @@ def coco_document(space: ExplorationSpace, file_names: list[str]) -> dict[str, A
     }
 
 
-def write_space(space: ExplorationSpace, directory: Path) -> Path:
-    """Write views and annotations under ``directory``; returns the annotations path."""
+def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
+    """Replace ``path`` so that a crash leaves the old or the new file, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as f:
+        f.write(json.dumps(doc, indent=1))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_space(space: ExplorationSpace, directory: Path, annotated: bool = True) -> Path:
+    """Write views and annotations under ``directory``; returns the annotations path.
+
+    ``annotated=False``: a survey, whose views still wait for the operator's answers."""
     directory = Path(directory)
     (directory / IMAGE_DIR).mkdir(parents=True, exist_ok=True)
     names = [view_file_name(i) for i in range(space.n_views)]
@@ -86,9 +107,7 @@ def write_space(space: ExplorationSpace, directory: Path) -> Path:
         if not cv2.imwrite(str(directory / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR)):
             raise OSError(f"could not write {directory / name}")
     path = directory / ANNOTATIONS
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(coco_document(space, names), indent=1))
-    tmp.replace(path)
+    _write_json_atomic(path, coco_document(space, names, annotated))
     return path
 
 
@@ -97,16 +116,32 @@ def _require(cond: bool, path: Path, message: str) -> None:
         raise RecordingError(f"{path}: {message}")
 
 
-def read_space(directory: Path) -> ExplorationSpace:
-    """Load a scene directory, validating it; raises :class:`RecordingError` on any fault."""
-    directory = Path(directory)
-    path = directory / ANNOTATIONS
+def read_document(directory: Path) -> dict[str, Any]:
+    """The parsed ``annotations.json`` of a scene directory (only its JSON is checked here)."""
+    path = Path(directory) / ANNOTATIONS
     _require(path.is_file(), path, "missing (not a scene directory?)")
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RecordingError(f"{path}: not valid JSON ({exc})") from exc
     _require(isinstance(doc, dict), path, "top level must be an object")
+    return doc
+
+
+def unannotated(doc: dict[str, Any]) -> list[dict[str, Any]]:
+    """The images of ``doc`` that still wait for the operator's answer."""
+    return [img for img in doc.get("images", []) if img.get("annotated", True) is False]
+
+
+def read_space(directory: Path, require_annotated: bool = True) -> ExplorationSpace:
+    """Load a scene directory, validating it; raises :class:`RecordingError` on any fault.
+
+    A view not yet annotated is refused unless ``require_annotated`` is False (then it reads as
+    "no subject", which is only right for looking at the images, never for evaluation).
+    """
+    directory = Path(directory)
+    path = directory / ANNOTATIONS
+    doc = read_document(directory)
     images = doc.get("images")
     _require(
         isinstance(images, list) and len(images) > 0, path, "'images' must be a non-empty list"
@@ -138,10 +173,20 @@ def read_space(directory: Path) -> ExplorationSpace:
             path,
             f"{where}.visible_fraction must be null or in [0, 1]",
         )
+        _require(
+            isinstance(img.get("annotated", True), bool), path, f"{where}.annotated not a boolean"
+        )
         by_id[img["id"]] = k
         views.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         azimuths.append(float(az) % 360.0)
         fractions.append(math.nan if vis is None else float(vis))
+    waiting = [str(img["file_name"]) for img in unannotated(doc)]
+    _require(
+        not require_annotated or not waiting,
+        path,
+        f"{len(waiting)} views not annotated yet ({', '.join(waiting[:5])}"
+        f"{', ...' if len(waiting) > 5 else ''}): run `curiosity annotate {directory}`",
+    )
     rounded = np.round(np.asarray(azimuths), 3)
     dupes = sorted({float(a) for a in rounded if (rounded == a).sum() > 1})
     _require(not dupes, path, f"duplicate azimuths {dupes}")
@@ -168,3 +213,34 @@ def read_space(directory: Path) -> ExplorationSpace:
         visible_fraction=np.asarray(fractions)[order],
         metadata={k: v for k, v in info.items() if k != "description"},
     )
+
+
+def set_annotation(
+    directory: Path, image_id: int, box: np.ndarray | None, operator: str | None = None
+) -> dict[str, Any]:
+    """Record the operator's answer for one view of a scene directory; returns the document.
+
+    ``box`` is xyxy pixels, or None for "the subject is not in this view". A box is validated
+    against the image before anything is written, and the file is replaced atomically, so a bad
+    answer or a crash never costs the answers already given.
+    """
+    directory = Path(directory)
+    path = directory / ANNOTATIONS
+    doc = read_document(directory)
+    images = {img.get("id"): img for img in doc.get("images", []) if isinstance(img, dict)}
+    _require(image_id in images, path, f"no image with id {image_id}")
+    img = images[image_id]
+    annotations = [a for a in doc.get("annotations", []) if a.get("image_id") != image_id]
+    if box is not None:
+        try:
+            xyxy = validate_box(box, int(img["width"]), int(img["height"]))
+        except (BoxError, KeyError, TypeError, ValueError) as exc:
+            raise RecordingError(f"{path}: box for image {image_id} rejected: {exc}") from exc
+        next_id = 1 + max((int(a.get("id", 0)) for a in doc.get("annotations", [])), default=0)
+        annotations.append(coco_annotation(next_id, image_id, xyxy))
+    img["annotated"] = True
+    if operator is not None:
+        img["annotated_by"] = operator
+    doc["annotations"] = sorted(annotations, key=lambda a: a["image_id"])
+    _write_json_atomic(path, doc)
+    return doc

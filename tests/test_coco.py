@@ -2,12 +2,13 @@
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from agent.coco import RecordingError, read_space, write_space
+from agent.coco import RecordingError, read_space, set_annotation, write_space
 from sitl.scene import render_space
 from sitl.world import SceneConfig
 
@@ -102,3 +103,36 @@ def test_unreadable_image_and_broken_json_are_named(scene_dir: Path, tmp_path: P
         read_space(path)
     with pytest.raises(RecordingError, match="missing"):
         read_space(tmp_path / "nowhere")
+
+
+def test_survey_views_wait_for_annotation(scene_dir: Path, tmp_path: Path) -> None:
+    """A survey's views are refused for evaluation until the operator has answered each one."""
+    space = read_space(scene_dir)
+    survey = tmp_path / "survey"
+    write_space(replace(space, boxes=np.full_like(space.boxes, np.nan)), survey, annotated=False)
+    with pytest.raises(RecordingError, match=r"30 views not annotated yet .*view_00\.png"):
+        read_space(survey)
+    assert read_space(survey, require_annotated=False).has_subject.sum() == 0
+    doc = json.loads((survey / "annotations.json").read_text())
+    for img, box in zip(doc["images"], space.boxes, strict=True):
+        set_annotation(survey, img["id"], None if np.isnan(box[0]) else box, operator="test")
+    loaded = read_space(survey)
+    assert np.allclose(loaded.boxes, space.boxes, equal_nan=True, atol=1e-3)
+    marks = json.loads((survey / "annotations.json").read_text())["images"]
+    assert all(img["annotated"] and img["annotated_by"] == "test" for img in marks)
+
+
+def test_bad_answer_is_refused_and_loses_nothing(scene_dir: Path, tmp_path: Path) -> None:
+    path = copy(scene_dir, tmp_path)
+    before = (path / "annotations.json").read_bytes()
+    with pytest.raises(RecordingError, match="box for image 3 rejected"):
+        set_annotation(path, 3, np.array([10.0, 10.0, 500.0, 20.0]))
+    with pytest.raises(RecordingError, match="no image with id 99"):
+        set_annotation(path, 99, None)
+    assert (path / "annotations.json").read_bytes() == before
+    set_annotation(path, 3, np.array([10.0, 12.0, 40.0, 50.0]))  # a re-answer replaces the box
+    loaded = read_space(path)
+    doc = json.loads((path / "annotations.json").read_text())
+    view = [img["id"] for img in sorted(doc["images"], key=lambda i: i["azimuth_deg"])].index(3)
+    assert np.allclose(loaded.boxes[view], [10, 12, 40, 50])
+    assert len(doc["annotations"]) == len({a["image_id"] for a in doc["annotations"]})
