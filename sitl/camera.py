@@ -25,7 +25,7 @@ import numpy as np
 import pymap3d
 
 from agent.orbit import OrbitConfig
-from sitl.render import Renderer, mask_boxes
+from sitl.render import Renderer, shoot, subject_box
 from sitl.world import Scene, SceneConfig
 
 log = logging.getLogger(__name__)
@@ -193,20 +193,12 @@ class SimCamera:
         timestamp = time.time()
         eye, direction, _ = pose_to_view(self._pose_source(), self.config)
         target, fov, size = eye + 100.0 * direction, self.config.fov_deg, self.config.size
-        image, mask = self._full.render(eye, target, fov, size)
-        assert image is not None
-        boxes, counts = mask_boxes(mask, len(self.scene.objects))
-        unoccluded = 0
-        if counts[0]:  # the subject-only render is only needed when the subject is seen
-            _, solo = self._alone.render(eye, target, fov, size, rgb=False)
-            unoccluded = int((solo == 0).sum())
-        fraction = min(1.0, counts[0] / unoccluded) if unoccluded else 0.0
-        raw = _box(boxes[0])
-        shown = (
-            raw is not None
-            and fraction >= self.config.hidden_threshold
-            and min(raw[2] - raw[0], raw[3] - raw[1]) >= self.config.min_box_px
+        image, boxes, fraction = shoot(
+            self._full, self._alone, eye, target, fov, size, len(self.scene.objects)
         )
+        raw = _box(boxes[0])
+        box = subject_box(boxes, fraction, self.config.hidden_threshold, self.config.min_box_px)
+        shown = None if box is None else _box(box)
         ok, buf = cv2.imencode(
             ".jpg",
             cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
@@ -217,7 +209,7 @@ class SimCamera:
         with self._cond:
             fid, self._next_id = self._next_id, self._next_id + 1
             eye_t = (float(eye[0]), float(eye[1]), float(eye[2]))
-            truth = FrameTruth(fid, timestamp, raw if shown else None, fraction, raw, eye_t)
+            truth = FrameTruth(fid, timestamp, shown, fraction, raw, eye_t)
             self._truths[fid] = truth
             while len(self._truths) > self.config.truth_capacity:
                 self._truths.popitem(last=False)

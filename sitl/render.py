@@ -188,3 +188,40 @@ def mask_boxes(mask: np.ndarray, n_objects: int) -> tuple[np.ndarray, np.ndarray
         ys, xs = np.nonzero(mask == k)
         boxes[k] = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
     return boxes, counts
+
+
+def shoot(
+    full: Renderer,
+    alone: Renderer,
+    eye: np.ndarray,
+    target: np.ndarray,
+    fov_deg: float,
+    size: int,
+    n_objects: int,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """One view with its truth: (image, every object's visible box, subject's visible fraction).
+
+    ``alone`` holds the subject only; the fraction is the subject's pixels in the full render
+    over its pixels alone. The second render is skipped when the subject is not seen at all,
+    the common case behind an obstacle.
+    """
+    image, mask = full.render(eye, target, fov_deg, size)
+    assert image is not None
+    boxes, counts = mask_boxes(mask, n_objects)
+    fraction = 0.0
+    if counts[0]:
+        _, solo = alone.render(eye, target, fov_deg, size, rgb=False)
+        unoccluded = int((solo == 0).sum())
+        fraction = min(1.0, counts[0] / unoccluded) if unoccluded else 0.0
+    return image, boxes, fraction
+
+
+def subject_box(
+    boxes: np.ndarray, fraction: float, hidden_threshold: float, min_box_px: float
+) -> np.ndarray | None:
+    """The subject's ground-truth box, or None where an operator would say "not visible":
+    less than ``hidden_threshold`` of it shows, or it is under ``min_box_px`` on a side."""
+    box = boxes[0]
+    if np.isnan(box[0]) or fraction < hidden_threshold:
+        return None
+    return box if min(box[2] - box[0], box[3] - box[1]) >= min_box_px else None

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.space import ExplorationSpace
-from sitl.render import Renderer, mask_boxes
+from sitl.render import Renderer, shoot, subject_box
 from sitl.world import Scene, SceneConfig, generate_scene
 
 log = logging.getLogger(__name__)
@@ -57,18 +57,11 @@ def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
     subject_boxes = np.full((n, 4), np.nan)
     for v in range(n):
         eye, target = camera_pose(scene, config, v)
-        image, mask = full.render(eye, target, config.orbit.fov_deg, size)
-        assert image is not None
-        _, solo_mask = alone.render(eye, target, config.orbit.fov_deg, size, rgb=False)
-        views[v] = image
-        object_boxes[v], counts = mask_boxes(mask, len(scene.objects))
-        unoccluded = int((solo_mask == 0).sum())
-        fractions[v] = counts[0] / unoccluded if unoccluded else 0.0
-        box = object_boxes[v, 0]
-        big_enough = not np.isnan(box[0]) and min(box[2] - box[0], box[3] - box[1]) >= (
-            config.min_box_px
+        views[v], object_boxes[v], fractions[v] = shoot(
+            full, alone, eye, target, config.orbit.fov_deg, size, len(scene.objects)
         )
-        if fractions[v] >= config.hidden_threshold and big_enough:
+        box = subject_box(object_boxes[v], fractions[v], config.hidden_threshold, config.min_box_px)
+        if box is not None:
             subject_boxes[v] = box
     space = ExplorationSpace(
         views=views,
