@@ -14,7 +14,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-COMMAND_MODULES = ("sitl.cli", "trainee.cli", "agent.cli", "flight.cli")
+COMMAND_MODULES = ("sitl.cli", "trainee.cli", "agent.cli", "flight.cli", "flight.console_cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

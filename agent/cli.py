@@ -124,6 +124,7 @@ def run_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from agent.behaviour import write_behaviour
     from agent.coco import RecordingError
     from agent.evaluate import EvalConfig, check_scenes, check_strategies, evaluate
     from agent.report import format_table, write_results
@@ -163,13 +164,15 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     if args.starts > env_config.orbit.n_views:
         parser.error(f"--starts: at most {env_config.orbit.n_views} (views), got {args.starts}")
     try:
-        check_scenes(config.scenes, env_config.orbit.n_views)
+        check_scenes(config.scenes, env_config.orbit.n_views, env_config.scene.image_size)
     except RecordingError as exc:
         parser.error(f"--scenes: {exc}")
     results = evaluate(config)
     paths = write_results(results, args.out)
+    paths.append(write_behaviour(results, args.out))
     log.info("results in %s (%s)", args.out, ", ".join(p.name for p in paths))
     print(format_table(results), end="")
+    print(paths[-1].read_text(), end="")
     return 0
 
 

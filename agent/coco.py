@@ -55,12 +55,18 @@ def coco_annotation(annotation_id: int, image_id: int, box: np.ndarray) -> dict[
 
 
 def coco_document(
-    space: ExplorationSpace, file_names: list[str], annotated: bool = True
+    space: ExplorationSpace,
+    file_names: list[str],
+    annotated: bool = True,
+    extras: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """The COCO dictionary of a space whose images are (or will be) at ``file_names``.
 
-    ``annotated=False`` marks every view as not yet looked at (a fresh survey)."""
+    ``annotated=False`` marks every view as not yet looked at (a fresh survey). ``extras[i]``
+    adds JSON fields to image ``i`` (a survey's frame id and measured pose), kept by readers."""
     height, width = space.image_size
+    if extras is not None and len(extras) != space.n_views:
+        raise ValueError(f"extras: {len(extras)} entries for {space.n_views} views")
     images, annotations = [], []
     for i in range(space.n_views):
         vis = float(space.visible_fraction[i])
@@ -75,6 +81,10 @@ def coco_document(
                 "annotated": annotated,
             }
         )
+        extra = extras[i] if extras is not None else {}
+        if clash := sorted(images[-1].keys() & extra.keys()):
+            raise ValueError(f"extras[{i}] would overwrite {clash}")
+        images[-1].update(extra)
         box = space.box(i)
         if box is not None:
             annotations.append(coco_annotation(len(annotations) + 1, i + 1, box))
@@ -96,10 +106,16 @@ def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def write_space(space: ExplorationSpace, directory: Path, annotated: bool = True) -> Path:
+def write_space(
+    space: ExplorationSpace,
+    directory: Path,
+    annotated: bool = True,
+    extras: list[dict[str, Any]] | None = None,
+) -> Path:
     """Write views and annotations under ``directory``; returns the annotations path.
 
-    ``annotated=False``: a survey, whose views still wait for the operator's answers."""
+    ``annotated=False``: a survey, whose views still wait for the operator's answers.
+    ``extras``: per-image fields, as in :func:`coco_document`."""
     directory = Path(directory)
     (directory / IMAGE_DIR).mkdir(parents=True, exist_ok=True)
     names = [view_file_name(i) for i in range(space.n_views)]
@@ -107,7 +123,7 @@ def write_space(space: ExplorationSpace, directory: Path, annotated: bool = True
         if not cv2.imwrite(str(directory / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR)):
             raise OSError(f"could not write {directory / name}")
     path = directory / ANNOTATIONS
-    _write_json_atomic(path, coco_document(space, names, annotated))
+    _write_json_atomic(path, coco_document(space, names, annotated, extras))
     return path
 
 

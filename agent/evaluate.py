@@ -170,13 +170,18 @@ def check_strategies(strategies: tuple[str, ...], checkpoint: str | None) -> Non
             make_policy(name, checkpoint=checkpoint)
 
 
-def check_scenes(scenes: tuple[str, ...], n_views: int) -> dict[str, Any]:
-    """Load recorded scenes (raises agent.coco.RecordingError, a ValueError, on a bad one)."""
+def check_scenes(scenes: tuple[str, ...], n_views: int, size: int = 128) -> dict[str, Any]:
+    """Load recorded scenes (raises agent.coco.RecordingError, a ValueError, on a bad one).
+
+    Views are centre-cropped and resized to ``size`` square (agent.space.square_resized): a
+    surveyed orbit keeps its camera's native frames, the trainee wants the simulator's size.
+    """
     from agent.coco import RecordingError, read_space
+    from agent.space import square_resized
 
     spaces = {}
     for scene in scenes:
-        space = read_space(Path(scene))
+        space = square_resized(read_space(Path(scene)), size)
         if space.n_views != n_views:
             raise RecordingError(f"{scene}: has {space.n_views} views, the orbit {n_views}")
         spaces[str(scene)] = space
@@ -289,7 +294,8 @@ class _Runner:
         if self.env is None:
             self.env = OrbitEnv(self.config.env_config())
         if item.scene is not None and item.scene not in self.spaces:
-            self.spaces.update(check_scenes((item.scene,), self.env.config.orbit.n_views))
+            cfg = self.env.config
+            self.spaces.update(check_scenes((item.scene,), cfg.orbit.n_views, cfg.scene.image_size))
         policy = build_policy(strategy, self.env, self.config.checkpoint)
         return run_episode(strategy, self.env, policy, item, self.spaces)
 
@@ -314,7 +320,7 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     """Run every strategy on the planned episodes; returns ``{"config", "strategies"}``."""
     env_config = config.env_config()
     check_strategies(config.strategies, config.checkpoint)
-    spaces = check_scenes(config.scenes, env_config.orbit.n_views)
+    spaces = check_scenes(config.scenes, env_config.orbit.n_views, env_config.scene.image_size)
     plan = plan_episodes(config, env_config.orbit.n_views)
     jobs = [(s, item) for s in config.strategies for item in plan]
     done: dict[tuple[str, int], dict[str, Any]] = {}

@@ -81,3 +81,56 @@ class ExplorationSpace:
         )
         out.setflags(write=False)
         return out
+
+
+def square_resized(
+    space: ExplorationSpace, size: int = 128, min_kept: float = 0.5
+) -> ExplorationSpace:
+    """The space with every view centre-cropped to a square and area-resized to ``size``.
+
+    The trainee and the agent work on square views at one resolution (the simulator's 128 px),
+    but a real camera records 16:9 frames at its own resolution. Cropping the centre keeps the
+    orbit geometry (the camera is aimed at the subject, so it sits at the centre) and the square
+    FOV the orbit assumes; INTER_AREA averages pixels rather than aliasing them when shrinking.
+    Boxes move with the crop and are clipped to it; one that keeps less than ``min_kept`` of its
+    area inside the crop becomes "no subject", as an operator shown the cropped view would say.
+    A space already ``size`` x ``size`` is returned unchanged.
+    """
+    if size < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    h, w = space.image_size
+    if h == w == size:
+        return space
+    side = min(h, w)
+    x0, y0 = (w - side) // 2, (h - side) // 2
+    views = np.stack(
+        [
+            cv2.resize(
+                np.ascontiguousarray(v[y0 : y0 + side, x0 : x0 + side]),
+                (size, size),
+                interpolation=cv2.INTER_AREA,
+            )
+            for v in space.views
+        ]
+    )
+    boxes = np.full_like(space.boxes, np.nan)
+    for i, b in enumerate(space.boxes):
+        if np.isnan(b[0]):
+            continue
+        moved = b - np.array([x0, y0, x0, y0], dtype=np.float64)
+        clipped = np.clip(moved, 0.0, float(side))
+        area = (b[2] - b[0]) * (b[3] - b[1])
+        kept = (clipped[2] - clipped[0]) * (clipped[3] - clipped[1])
+        if area > 0 and kept >= min_kept * area and min(clipped[2:] - clipped[:2]) > 0:
+            boxes[i] = clipped * (size / side)
+    metadata = {
+        **space.metadata,
+        "square_resized": {"from_hw": [h, w], "crop_xy_side": [x0, y0, side], "size": size},
+    }
+    return ExplorationSpace(
+        views=views,
+        boxes=boxes,
+        azimuths_deg=space.azimuths_deg.copy(),
+        visible_fraction=space.visible_fraction.copy(),
+        metadata=metadata,
+    )

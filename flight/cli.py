@@ -1,12 +1,15 @@
-"""``curiosity fly``: fly the orbit mission against a vehicle, or against a SITL it starts."""
+"""``curiosity fly`` and ``curiosity survey``: fly the orbit mission, or record the orbit once,
+against a vehicle or against a SITL it starts."""
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -67,7 +70,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mqtt-password", default=None)
     p.add_argument("--mqtt-ca", default=None, help="CA file: use TLS")
     p.add_argument("--mission-id", default=None, help="operator topic namespace")
-    p.add_argument("--operator-timeout", type=float, default=10.0, help="seconds per request")
+    p.add_argument(
+        "--operator-timeout",
+        type=float,
+        default=None,
+        help="seconds per request (default 10; 120 with --console: a person answers)",
+    )
+    p.add_argument(
+        "--console",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the operator console on 127.0.0.1:PORT (with --sitl the simulated "
+        "operator is then silent: you answer)",
+    )
     p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
     p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
     p.add_argument("--steps", type=int, default=12, help="agent steps T")
@@ -79,6 +95,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(run=run_fly, subparser=p)
+    from flight.survey_cli import register_survey
+
+    register_survey(sub)
 
 
 def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
@@ -94,7 +113,7 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
             host=args.mqtt[0],
             port=args.mqtt[1],
             mission_id=mission_id,
-            timeout_s=args.operator_timeout,
+            timeout_s=operator_timeout(args),
             username=args.mqtt_user,
             password=args.mqtt_password,
             tls_ca_file=args.mqtt_ca,
@@ -151,13 +170,35 @@ def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[s
             mission_id=args.mission_id,
             space_out=args.out / "space",
             log_path=args.out / "sitl.log",
-            operator_silent=args.sitl_operator_silent,
+            operator_silent=args.sitl_operator_silent or args.console is not None,
             operator_hostile=tuple(v for v in args.sitl_operator_hostile.split(",") if v),
         )
-        with running_sitl(sitl_cfg) as sitl:
+        with running_sitl(sitl_cfg) as sitl, serving_console(args, broker.host, broker.port):
             info = sitl.info
             args.mqtt = (broker.host, broker.port)
             return fly(sitl_mission_config(args, info))
+
+
+def operator_timeout(args: argparse.Namespace) -> float:
+    """--operator-timeout, or its default: a person at the console needs longer than a program."""
+    if args.operator_timeout is not None:
+        return float(args.operator_timeout)
+    return 120.0 if getattr(args, "console", None) is not None else 10.0
+
+
+@contextlib.contextmanager
+def serving_console(args: argparse.Namespace, host: str, port: int) -> Iterator[None]:
+    """The operator console on --console PORT against this broker, for the flight's duration."""
+    if getattr(args, "console", None) is None:
+        yield
+        return
+    from flight.console import ConsoleConfig, console_thread
+    from flight.operator import OperatorConfig
+
+    operator = OperatorConfig(host=host, port=port, mission_id=args.mission_id)
+    with console_thread(ConsoleConfig(operator=operator, port=args.console)) as console:
+        log.info("operator console: open %s", console.url)
+        yield
 
 
 def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -172,8 +213,18 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         missing = [n for n in ("connect", "subject", "camera") if getattr(args, n) is None]
         if missing:
             parser.error(f"without --sitl, --{' and --'.join(missing)} required")
+        if args.console is not None and args.mqtt is None:
+            parser.error("--console without --sitl needs --mqtt (the broker to serve)")
+    if args.console is not None and not 0 <= args.console <= 65535:
+        parser.error(f"--console must be a port number, got {args.console}")
     try:
-        summary = fly_sitl(args) if args.sitl else fly(mission_config(args))
+        if args.sitl:
+            summary = fly_sitl(args)
+        else:
+            args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
+            config = mission_config(args)
+            with serving_console(args, *args.mqtt):
+                summary = fly(config)
     except GeofenceError as exc:
         log.error("%s", exc)
         print(f"refused: {exc}")

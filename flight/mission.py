@@ -250,6 +250,11 @@ class Mission:
         with t.phase("detection"):
             dets = (await asyncio.to_thread(self.detector.detect, [frame.image]))[0]
         shown = dets.above(DETECTION_THRESHOLD)
+        if channel is not None:  # for the operator console; best effort, never raises
+            done = {"interactions": self.requests, "training_rounds": self.training_rounds}
+            az = cfg.orbit.azimuth_deg(self.view)
+            with t.phase("status"):
+                await channel.publish_status(frame.image, step, az, shown, ap=self.ap, **done)
         with t.phase("decision"):
             action = int(self.policy.act(self._state(frame.image, shown), self._info(step, False)))
         self.actions.append(ACTION_NAMES[action])

@@ -20,7 +20,6 @@ import base64
 import contextlib
 import json
 import logging
-import math
 import socket
 import time
 import uuid
@@ -30,26 +29,31 @@ from pathlib import Path
 from typing import Any, Self
 
 import aiomqtt
-import cv2
 import numpy as np
 
-from trainee.boxes import BoxError, validate_box
+from flight.protocol import (  # noqa: F401 - the protocol's names stay importable from here
+    PROTOCOL_VERSION,
+    REJECT_BOX,
+    REJECT_DUPLICATE,
+    REJECT_FIELD,
+    REJECT_JSON,
+    REJECT_LATE,
+    REJECT_UNKNOWN,
+    ReplyError,
+    encode_jpeg,
+    parse_reply,
+    reply_box,
+    status_message,
+)
+from trainee.detector import Detections
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_VERSION = 1
 NODELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 """Nagle's algorithm adds ~40 ms each way to small MQTT packets on loopback; turn it off."""
 EXCERPT_CHARS = 160
+STATUS_TIMEOUT_S = 1.0  # a status is stale by the next step; never hold the flight up for one
 _FORGET_AFTER = 4096  # ids of finished requests kept to tell late/duplicate from unknown
-
-# Reasons a reply is rejected; each rejection's text starts with one of these.
-REJECT_JSON = "malformed JSON"
-REJECT_FIELD = "bad field"
-REJECT_UNKNOWN = "unknown request_id"
-REJECT_LATE = "late reply"
-REJECT_DUPLICATE = "duplicate reply"
-REJECT_BOX = "bad box"
 
 
 class OperatorError(RuntimeError):
@@ -112,6 +116,10 @@ class OperatorConfig:
     def reply_topic(self) -> str:
         return self.topic_prefix + "reply"
 
+    @property
+    def status_topic(self) -> str:
+        return self.topic_prefix + "status"
+
     def tls_params(self) -> aiomqtt.TLSParameters | None:
         """aiomqtt's TLS settings, or None for plain TCP."""
         if self.tls_ca_file is None:
@@ -157,62 +165,6 @@ class _Pending:
     future: asyncio.Future[OperatorAnswer]
     request: dict[str, Any]  # step, azimuth_deg, frame_id, width, height: copied to the answer
     started: float = field(default_factory=time.monotonic)
-
-
-class ReplyError(ValueError):
-    """A reply that is not answered with; ``str()`` starts with one of the ``REJECT_*`` reasons."""
-
-
-def encode_jpeg(image_rgb: np.ndarray, quality: int = 90) -> bytes:
-    """JPEG bytes of an RGB uint8 image (OpenCV wants BGR)."""
-    image = np.asarray(image_rgb)
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"image must be HxWx3 uint8 RGB, got {image.dtype} {image.shape}")
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf.tobytes()
-
-
-def _reject_constant(name: str) -> float:
-    raise ReplyError(f"{REJECT_JSON}: non-standard constant {name}")
-
-
-def parse_reply(payload: bytes) -> dict[str, Any]:
-    """Decode a reply and check its types; raises :class:`ReplyError`. The box is checked later,
-    against the size of the image it refers to."""
-    try:
-        doc = json.loads(payload.decode("utf-8"), parse_constant=_reject_constant)
-    except UnicodeDecodeError as exc:
-        raise ReplyError(f"{REJECT_JSON}: not UTF-8 ({exc.reason})") from exc
-    except json.JSONDecodeError as exc:
-        raise ReplyError(f"{REJECT_JSON}: {exc}") from exc
-    if not isinstance(doc, dict):
-        raise ReplyError(f"{REJECT_JSON}: top level is {type(doc).__name__}, not an object")
-    version = doc.get("version")
-    if type(version) is not int or version != PROTOCOL_VERSION:
-        raise ReplyError(f"{REJECT_FIELD}: version must be {PROTOCOL_VERSION}, got {version!r}")
-    if not isinstance(doc.get("request_id"), str):
-        raise ReplyError(f"{REJECT_FIELD}: request_id must be a string")
-    if not isinstance(doc.get("visible"), bool):
-        raise ReplyError(f"{REJECT_FIELD}: visible must be true or false")
-    operator = doc.get("operator")
-    if operator is not None and not isinstance(operator, str):
-        raise ReplyError(f"{REJECT_FIELD}: operator must be a string")
-    box = doc.get("box")
-    if doc["visible"]:
-        if box is None:
-            raise ReplyError(f"{REJECT_BOX}: visible is true but there is no box")
-        numbers = isinstance(box, list) and len(box) == 4
-        if not numbers or not all(type(v) in (int, float) for v in box):
-            raise ReplyError(f"{REJECT_BOX}: box must be a list of four numbers, got {box!r}")
-        if not all(math.isfinite(v) for v in box):
-            raise ReplyError(f"{REJECT_BOX}: non-finite coordinate in {box!r}")
-    elif box is not None:
-        raise ReplyError(f"{REJECT_BOX}: visible is false but a box was given")
-    return doc
 
 
 def _excerpt(payload: bytes) -> str:
@@ -304,6 +256,7 @@ class OperatorChannel:
             "height": int(height),
             "image_jpeg_b64": base64.b64encode(jpeg).decode("ascii"),
             "sent_at": time.time(),
+            "timeout_s": float(self.config.timeout_s if timeout_s is None else timeout_s),
         }
         fields = ("step", "azimuth_deg", "frame_id", "width", "height")
         pending = _Pending(
@@ -328,6 +281,43 @@ class OperatorChannel:
             # Timed out, cancelled or failed: a reply that still comes is late, not unknown.
             if request_id not in self._finished:
                 self._finish(request_id, "late")
+
+    async def publish_status(
+        self,
+        image_rgb: np.ndarray,
+        step: int,
+        azimuth_deg: float,
+        detections: Detections,
+        *,
+        interactions: int,
+        training_rounds: int,
+        ap: float | None,
+    ) -> bool:
+        """Publish the step's status (QoS 0) for the operator console; False if it failed.
+
+        Best effort by design: the console is a window on the flight, not part of it, so a
+        failure is logged and never raised into the mission.
+        """
+        try:
+            if self._client is None or self._failure is not None:
+                raise OperatorError("not connected")
+            message = status_message(
+                self.config.mission_id,
+                image_rgb,
+                step,
+                azimuth_deg,
+                detections.boxes,
+                detections.scores,
+                interactions=interactions,
+                training_rounds=training_rounds,
+                ap=ap,
+            )
+            async with asyncio.timeout(STATUS_TIMEOUT_S):
+                await self._client.publish(self.config.status_topic, json.dumps(message), qos=0)
+        except Exception as exc:  # anything at all: the flight must go on
+            log.warning("status for step %d not published: %s", step, exc)
+            return False
+        return True
 
     def _finish(self, request_id: str, how: str) -> None:
         self._pending.pop(request_id, None)
@@ -354,13 +344,7 @@ class OperatorChannel:
                 if how == "answered" or pending is not None:
                     raise ReplyError(f"{REJECT_DUPLICATE}: request {request_id} already answered")
                 raise ReplyError(f"{REJECT_UNKNOWN}: {request_id}")
-            box = None
-            if doc["visible"]:
-                try:
-                    size = pending.request["width"], pending.request["height"]
-                    box = validate_box(doc["box"], *size)
-                except BoxError as exc:
-                    raise ReplyError(f"{REJECT_BOX}: {exc}") from exc
+            box = reply_box(doc, pending.request["width"], pending.request["height"])
         except ReplyError as exc:
             self._reject(str(exc), payload)
             return None

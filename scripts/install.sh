@@ -7,13 +7,15 @@ cd "$(dirname "$0")/.."
 extras=""
 if [[ "${1:-}" == "--test" ]]; then
   extras="[test]"
-  # The integration tests start a real MQTT broker.
-  if ! command -v mosquitto >/dev/null 2>&1; then
-    if [[ $(id -u) -eq 0 ]]; then
-      apt-get update -q && apt-get install -y -q --no-install-recommends mosquitto
-    else
-      sudo apt-get update -q && sudo apt-get install -y -q --no-install-recommends mosquitto
-    fi
+  # The integration tests start a real MQTT broker, and drive the operator console in Debian's
+  # chromium (Playwright uses it as is: no browser download).
+  missing=()
+  command -v mosquitto >/dev/null 2>&1 || missing+=(mosquitto)
+  [[ -x /usr/bin/chromium ]] || missing+=(chromium)
+  if [[ ${#missing[@]} -gt 0 ]]; then
+    sudo=""
+    [[ $(id -u) -eq 0 ]] || sudo="sudo"
+    $sudo apt-get update -q && $sudo apt-get install -y -q --no-install-recommends "${missing[@]}"
   fi
 fi
 python3 -m venv .venv

@@ -1,0 +1,131 @@
+"""``curiosity console`` and ``curiosity annotate``: the operator's side, in a web browser."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from flight.cli import _host_port
+
+if TYPE_CHECKING:  # heavy imports stay inside the commands (``curiosity --help`` is instant)
+    from flight.console import ConsoleConfig
+    from flight.operator import OperatorConfig
+
+log = logging.getLogger(__name__)
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in [0, 65535] (0: any free), got {port}")
+    return port
+
+
+def _broker_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mqtt-user", default=None)
+    p.add_argument("--mqtt-password", default=None)
+    p.add_argument("--mqtt-ca", default=None, help="CA file: use TLS")
+    p.add_argument("--host", default="127.0.0.1", help="HTTP bind address of the console")
+    p.add_argument("--port", type=_port, default=8080, help="HTTP port of the console (0: any)")
+    p.add_argument("--operator-name", default="console", help="who answers, for the log")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "console",
+        help="serve the operator console: answer the drone's box requests in a browser",
+        description="Serve a web page that shows the drone's box requests and its current view "
+        "with the trainee's detections, and publishes the operator's answers over MQTT.",
+    )
+    p.add_argument("--mqtt", type=_host_port, required=True, help="broker HOST:PORT")
+    p.add_argument("--mission-id", required=True, help="the mission's topic namespace")
+    _broker_args(p)
+    p.set_defaults(run=run_console, subparser=p)
+
+    p = sub.add_parser(
+        "annotate",
+        help="box the subject in each unannotated view of a recorded scene directory",
+        description="Ask the operator, through the console, for every view of DIR still marked "
+        "unannotated, and record each answer at once (a rerun skips answered views). Without "
+        "--mqtt it starts an embedded broker; it exits when every view is answered.",
+    )
+    p.add_argument("directory", type=Path, metavar="DIR", help="scene directory (agent.coco)")
+    p.add_argument("--mqtt", type=_host_port, default=None, help="broker HOST:PORT")
+    p.add_argument("--mission-id", default="annotate", help="topic namespace")
+    p.add_argument("--no-console", action="store_true", help="answer from a console run elsewhere")
+    _broker_args(p)
+    p.set_defaults(run=run_annotate, subparser=p)
+
+
+def _operator(args: argparse.Namespace) -> OperatorConfig:
+    from flight.operator import OperatorConfig
+
+    return OperatorConfig(
+        host=args.mqtt[0],
+        port=args.mqtt[1],
+        mission_id=args.mission_id,
+        username=args.mqtt_user,
+        password=args.mqtt_password,
+        tls_ca_file=args.mqtt_ca,
+    )
+
+
+def _console_config(args: argparse.Namespace, operator: OperatorConfig | None) -> ConsoleConfig:
+    from flight.console import ConsoleConfig
+    from flight.operator import OperatorConfig
+
+    return ConsoleConfig(
+        operator=operator or OperatorConfig(mission_id=args.mission_id),
+        host=args.host,
+        port=args.port,
+        operator_name=args.operator_name,
+    )
+
+
+def run_console(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from flight.console import Console
+
+    console = Console(_console_config(args, _operator(args)))
+    try:
+        asyncio.run(console.run())
+    except KeyboardInterrupt:
+        log.info("console stopped")
+    except OSError as exc:
+        log.error("cannot serve the console on %s:%d: %s", args.host, args.port, exc)
+        return 1
+    return 0
+
+
+def run_annotate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from agent.coco import RecordingError
+    from flight.annotate import annotate_with_console
+    from flight.operator import OperatorError
+
+    if not (args.directory / "annotations.json").is_file():
+        parser.error(f"{args.directory} is not a scene directory (no annotations.json)")
+    operator = None if args.mqtt is None else _operator(args)
+    if args.no_console and operator is None:
+        parser.error("--no-console needs --mqtt (the broker a console elsewhere listens to)")
+    console = None if args.no_console else _console_config(args, operator)
+    try:
+        result = asyncio.run(annotate_with_console(args.directory, operator, console))
+    except KeyboardInterrupt:
+        log.warning("interrupted: the answers given so far are saved; rerun to go on")
+        return 130
+    except (RecordingError, OperatorError, OSError) as exc:
+        log.error("annotate: %s", exc)
+        return 1
+    log.info(
+        "%s: %d views answered (%d boxes), %d were already annotated",
+        args.directory,
+        result.answered,
+        result.boxes,
+        result.already,
+    )
+    return 0

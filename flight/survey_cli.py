@@ -1,0 +1,140 @@
+"""``curiosity survey``: record the orbit once, against a vehicle or against a SITL it starts.
+
+Registered by flight/cli.py next to ``fly``, whose argument parsers it shares; kept in its own
+module so that the two commands' code can change independently. Heavy imports (MAVSDK, OpenCV)
+stay inside the command, so ``--help`` and argument errors are instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from flight.cli import _subject
+
+log = logging.getLogger(__name__)
+
+
+def register_survey(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "survey",
+        help="fly the whole orbit once and record every view (the field protocol's recording)",
+        description="Fly the 30 orbit points once, take one settled camera frame at each and "
+        "write DIR as a scene directory (COCO, every view waiting for the operator's answer) "
+        "plus DIR/survey.json. With --sitl, starts the simulator and surveys it (its rendered "
+        "truth lands in DIR/sitl_truth). Exit status 3: refused by the geofence; 4: the vehicle "
+        "link failed; 5: the camera failed (the vehicle is brought home first).",
+    )
+    p.add_argument("--sitl", action="store_true", help="start the simulator and survey it")
+    p.add_argument("--seed", type=int, default=0, help="SITL scene seed")
+    p.add_argument("--clock-rate", type=float, default=5.0, help="SITL sim seconds per wall s")
+    p.add_argument("--connect", help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
+    p.add_argument("--subject", type=_subject, help="orbit centre LAT,LON,ALT_AMSL")
+    p.add_argument("--camera", help="MJPEG URL (http://), RTSP URL, video file or USB index")
+    p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
+    p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
+    p.add_argument("--settle", type=float, default=1.0, help="seconds to settle at each view")
+    p.add_argument("--frame-timeout", type=float, default=5.0, help="seconds to wait per frame")
+    p.add_argument("--max-radius", type=float, default=300.0, help="geofence radius from home")
+    p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
+    p.add_argument("--out", type=Path, required=True, help="scene directory to create")
+    p.set_defaults(run=run_survey, subparser=p)
+
+
+def survey_config(args: argparse.Namespace, **overrides: Any) -> Any:
+    """The survey the arguments describe (raises ValueError naming a bad field)."""
+    from agent.orbit import OrbitConfig
+    from flight.geofence import Geofence
+    from flight.survey import SurveyConfig
+
+    values = dict(
+        connect=args.connect,
+        camera=args.camera,
+        subject=args.subject,
+        out=args.out,
+        orbit=OrbitConfig(distance_m=args.standoff, elevation_deg=args.elevation),
+        fence=Geofence(max_radius_m=args.max_radius, max_altitude_m=args.max_altitude),
+        settle_s=args.settle,
+        frame_timeout_s=args.frame_timeout,
+    )
+    values.update(overrides)
+    return SurveyConfig(**values)
+
+
+def sitl_survey_config(args: argparse.Namespace, info: dict, **overrides: Any) -> Any:
+    """The survey of a running ``curiosity sitl``, from the JSON line it printed."""
+    return survey_config(
+        args,
+        connect=info["mavlink"],
+        camera=info["camera"],
+        subject=tuple(info["subject"]),
+        **overrides,
+    )
+
+
+def survey_sitl(args: argparse.Namespace) -> dict[str, Any]:
+    """Start the simulator (its truth in DIR/sitl_truth), survey it, stop it."""
+    from flight.sitl_process import SitlProcessConfig, running_sitl
+    from flight.survey import survey
+
+    sitl_cfg = SitlProcessConfig(
+        seed=args.seed,
+        clock_rate=args.clock_rate,
+        space_out=args.out / "sitl_truth",
+        log_path=args.out / "sitl.log",
+    )
+    with running_sitl(sitl_cfg) as sitl:
+        return asyncio.run(survey(sitl_survey_config(args, sitl.info)))
+
+
+def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from agent.coco import ANNOTATIONS
+    from flight.camera import CameraTimeout, StreamError
+    from flight.geofence import GeofenceError
+    from flight.survey import SurveyError, survey
+    from flight.vehicle_link import LinkError
+
+    given = [n for n in ("connect", "subject", "camera") if getattr(args, n) is not None]
+    if args.sitl and given:
+        parser.error(f"--sitl starts its own vehicle and camera: drop --{' and --'.join(given)}")
+    if not args.sitl and len(given) < 3:
+        missing = [n for n in ("connect", "subject", "camera") if n not in given]
+        parser.error(f"without --sitl, --{' and --'.join(missing)} required")
+    for flag, value, ok, rule in (
+        ("--standoff", args.standoff, args.standoff > 0, "> 0"),
+        ("--elevation", args.elevation, 0 < args.elevation < 90, "in (0, 90)"),
+        ("--settle", args.settle, args.settle >= 0, ">= 0"),
+        ("--frame-timeout", args.frame_timeout, args.frame_timeout > 0, "> 0"),
+        ("--clock-rate", args.clock_rate, args.clock_rate > 0, "> 0"),
+        ("--seed", args.seed, args.seed >= 0, ">= 0"),
+    ):
+        if not ok:
+            parser.error(f"{flag} must be {rule}, got {value:g}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
+    if (args.out / ANNOTATIONS).exists():
+        parser.error(f"--out {args.out} holds a survey already: choose another directory")
+    try:
+        result = survey_sitl(args) if args.sitl else asyncio.run(survey(survey_config(args)))
+    except GeofenceError as exc:
+        print(f"refused: {exc}")
+        return 3
+    except (CameraTimeout, StreamError, SurveyError) as exc:
+        log.error("camera failed: %s (see %s/survey.json)", exc, args.out)
+        return 5
+    except (LinkError, TimeoutError) as exc:
+        log.error("vehicle link failed: %s (see %s/survey.json)", exc, args.out)
+        return 4
+    except KeyboardInterrupt:
+        log.warning("interrupted: the vehicle was brought to a safe state (see survey.json)")
+        return 130
+    keep = ("views", "max_position_error_m", "max_azimuth_error_deg", "safe_state", "wall_s")
+    print(json.dumps({"out": str(args.out), **{k: result[k] for k in keep}}))
+    return 0
+
+
+__all__ = ["register_survey", "run_survey", "sitl_survey_config", "survey_config", "survey_sitl"]

@@ -1,0 +1,272 @@
+"""The operator console in a real headless browser: real brokers, real MQTT, the real page.
+
+A person's answers travel page -> WebSocket -> console server -> MQTT -> the drone's
+OperatorChannel, so each test drives Debian's chromium with Playwright (mouse drags on the
+canvas, button clicks) and checks what arrives on the drone side: a SITL flight that trains on
+the box drawn, "not visible", a malformed answer refused with its reason shown, and a recorded
+scene annotated through the page. Set CURIOSITY_CONSOLE_SCREENSHOT=docs/console.png to keep the
+screenshot the flight test takes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+import json
+import os
+import shutil
+import threading
+import time
+from collections.abc import Coroutine, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agent.coco import read_document, read_space, set_annotation, write_space
+from agent.space import ExplorationSpace
+from curiosity_cli import build_parser, main
+from flight.broker import free_port, start_broker
+from flight.cli import fly_sitl
+from flight.console import ConsoleConfig, console_thread
+from flight.operator import OperatorChannel, OperatorConfig
+from trainee.detector import Detections
+
+sync_api = pytest.importorskip("playwright.sync_api")
+CHROMIUM = "/usr/bin/chromium"
+pytestmark = pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="chromium not installed (scripts/install.sh --test)"
+)
+
+
+class Background:
+    """An event loop in a thread: the drone side runs there while Playwright drives the page."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+
+    def submit(self, coro: Coroutine[Any, Any, Any]) -> Future[Any]:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop)
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5.0)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    with sync_api.sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, headless=True)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture()
+def page(browser: Any) -> Iterator[Any]:
+    page = browser.new_page(viewport={"width": 1180, "height": 720})
+    yield page
+    page.close()
+
+
+@pytest.fixture(scope="module")
+def drone() -> Iterator[tuple[OperatorConfig, Any, Background]]:
+    """A broker, the console on it, and the drone's channel open on a background loop."""
+    bg = Background()
+    with start_broker("embedded") as broker:
+        op = OperatorConfig(host=broker.host, port=broker.port, mission_id="console", timeout_s=20)
+        channel = OperatorChannel(op)
+        bg.submit(channel.__aenter__()).result(10)
+        with console_thread(ConsoleConfig(operator=op, port=0)) as console:
+            yield channel, console, bg
+        bg.submit(channel.__aexit__(None, None, None)).result(10)
+    bg.close()
+
+
+def view(w: int = 160, h: int = 120) -> np.ndarray:
+    image = np.full((h, w, 3), 40, np.uint8)
+    image[h // 4 : h // 2, w // 3 : w // 2] = (220, 60, 40)
+    return image
+
+
+def open_console(page: Any, url: str, timeout_s: float = 60.0) -> None:
+    """Load the page, retrying while the console is still starting (a flight starts it late)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            page.goto(url, timeout=5000)
+            page.wait_for_selector("#link.ok", timeout=5000)
+            return
+        except sync_api.Error:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+def wait_pending(page: Any, n: int, timeout_s: float = 20.0) -> None:
+    page.wait_for_function(
+        f"document.body.dataset.pending === '{n}' && (!current || image !== null)",
+        timeout=timeout_s * 1000,
+    )
+
+
+def drag(page: Any, start: tuple[float, float], end: tuple[float, float]) -> list[float]:
+    """Drag on the request canvas between fractions of its shown size; the box in image px."""
+    bb = page.locator("#request-canvas").bounding_box()
+    width, height = page.evaluate("[current.request.width, current.request.height]")
+    page.mouse.move(bb["x"] + start[0] * bb["width"], bb["y"] + start[1] * bb["height"])
+    page.mouse.down()
+    page.mouse.move(bb["x"] + end[0] * bb["width"], bb["y"] + end[1] * bb["height"], steps=6)
+    page.mouse.up()
+    return [start[0] * width, start[1] * height, end[0] * width, end[1] * height]
+
+
+def test_flight_trains_on_the_box_drawn_in_the_console(tmp_path: Path, page: Any) -> None:
+    out, port = tmp_path / "flight", free_port()
+    flags = ["--steps", "2", "--policy", "jump7", "--seed", "1", "--clock-rate", "8"]
+    args = build_parser().parse_args(
+        ["fly", "--sitl", "--out", str(out), *flags, "--console", str(port)]
+    )
+    with ThreadPoolExecutor(1) as pool:
+        flight = pool.submit(fly_sitl, args, "embedded")
+        open_console(page, f"http://127.0.0.1:{port}/", timeout_s=90.0)
+        page.fill("#operator-name", "alice")
+        wait_pending(page, 1, timeout_s=60.0)  # jump7 asks at step 0; the simulated one is silent
+        page.wait_for_function("document.getElementById('stat-step').textContent === '0'")
+        assert page.inner_text("#queue-count") == "1 waiting"
+        assert page.evaluate("current.request.width") == 128  # shown at 4x: scale matters
+        truth = read_space(out / "space").box(0)  # box the subject, as a person would
+        frac = (0.2, 0.25, 0.8, 0.7) if truth is None else tuple(v / 128 for v in truth)
+        dragged = drag(page, frac[:2], frac[2:])
+        page.screenshot(path=str(tmp_path / "console.png"), full_page=True)
+        page.click("#send-box")
+        summary = flight.result(timeout=120)
+    if os.environ.get("CURIOSITY_CONSOLE_SCREENSHOT"):
+        shutil.copyfile(tmp_path / "console.png", os.environ["CURIOSITY_CONSOLE_SCREENSHOT"])
+    assert summary["actions"][0] == "request" and summary["faults"] == []
+    assert summary["accepted_replies"] == 1 and summary["rejected_replies"] == []
+    (answer,) = [json.loads(line) for line in (out / "annotations/answers.jsonl").open()]
+    assert answer["operator"] == "alice" and answer["visible"] and answer["step"] == 0
+    np.testing.assert_allclose(answer["box"], dragged, atol=0.5)
+    # The operator's label trained the detector (the round right after the answer), then AP.
+    assert summary["training_rounds"] >= 1 and len(summary["ap"]) >= 2
+    assert summary["timings"]["status"]["count"] == 2
+
+
+def test_not_visible_and_a_late_page_gets_the_queue(drone: Any, page: Any) -> None:
+    channel, console, bg = drone
+    image = view()
+    dets = Detections(np.array([[50.0, 30.0, 80.0, 60.0]]), np.array([0.7]))
+    status = channel.publish_status(image, 5, 60.0, dets, interactions=2, training_rounds=3, ap=0.4)
+    assert bg.submit(status).result(5)
+    first = bg.submit(channel.request(image, 5, 60.0, 50))
+    second = bg.submit(channel.request(image, 6, 60.0, 51))
+    deadline = time.monotonic() + 5
+    while len(console.pending) < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    open_console(page, console.url)  # opened after both requests were sent
+    wait_pending(page, 2)
+    assert page.inner_text("#stat-ap") == "0.400"
+    assert page.inner_text("#stat-detections") == "1"
+    page.click("#not-visible")
+    answer = first.result(5)
+    assert not answer.visible and answer.box is None and answer.step == 5
+    wait_pending(page, 1)
+    page.keyboard.press("n")  # the keyboard shortcut answers the next one
+    assert second.result(5).visible is False
+    wait_pending(page, 0)
+    assert "not visible" in page.inner_text("#message")
+
+
+def test_malformed_answer_refused_with_reason_then_valid_one_accepted(
+    drone: Any, page: Any
+) -> None:
+    channel, console, bg = drone
+    rejected_before = len(channel.rejected)
+    asked = bg.submit(channel.request(view(96, 64), 9, 108.0, 90))
+    open_console(page, console.url)
+    wait_pending(page, 1)
+    rid = page.evaluate("current.request.request_id")
+    outside = {"version": 1, "request_id": rid, "visible": True, "box": [90, 50, 140, 80]}
+    page.evaluate(f"consoleSocket.send({json.dumps(json.dumps(outside))})")
+    page.wait_for_function("document.getElementById('message').className === 'bad'")
+    assert "Refused: bad box" in page.inner_text("#message")
+    assert "outside the 96x64 image" in page.inner_text("#message")
+    page.evaluate("consoleSocket.send('not json')")
+    page.wait_for_function("document.getElementById('message').textContent.includes('JSON')")
+    assert page.inner_text("#queue-count") == "1 waiting"  # the request is still there
+    assert not asked.done()
+    dragged = drag(page, (0.1, 0.1), (0.5, 0.9))
+    page.click("#send-box")
+    answer = asked.result(5)
+    assert answer.visible and answer.operator == "console"
+    np.testing.assert_allclose(answer.box, dragged, atol=0.5)
+    assert len(channel.rejected) == rejected_before  # the drone never saw the bad ones
+    assert [r[0].split(":")[0] for r in console.refused[-2:]] == ["bad box", "malformed JSON"]
+
+
+def tiny_space(n: int = 3, w: int = 96, h: int = 72) -> ExplorationSpace:
+    views = np.stack([view(w, h) for _ in range(n)])
+    boxes = np.tile([w / 3, h / 4, w / 2, h / 2], (n, 1)).astype(np.float64)
+    return ExplorationSpace(
+        views=views,
+        boxes=boxes,
+        azimuths_deg=np.arange(n) * 12.0,
+        visible_fraction=np.full(n, np.nan),
+    )
+
+
+def test_annotate_a_scene_through_the_page(tmp_path: Path, page: Any) -> None:
+    scene, port = tmp_path / "scene", free_port()
+    write_space(tiny_space(), scene, annotated=False)
+    set_annotation(scene, 2, None, "earlier")  # answered in an earlier session: not asked again
+    with ThreadPoolExecutor(1) as pool:
+        session = pool.submit(main, ["annotate", str(scene), "--port", str(port)])
+        open_console(page, f"http://127.0.0.1:{port}/")
+        wait_pending(page, 1)
+        assert page.evaluate("current.request.step") == 0
+        box0 = drag(page, (0.25, 0.2), (0.6, 0.55))
+        page.click("#send-box")
+        page.wait_for_function("current !== null && current.request.step === 2 && image")
+        page.click("#not-visible")
+        assert session.result(timeout=20) == 0
+    doc = read_document(scene)
+    assert all(img["annotated"] for img in doc["images"])
+    assert [img.get("annotated_by") for img in doc["images"]] == ["console", "earlier", "console"]
+    space = read_space(scene)
+    np.testing.assert_allclose(space.boxes[0], box0, atol=0.5)
+    assert space.box(1) is None and space.box(2) is None
+
+
+def test_other_sites_cannot_answer(drone: Any) -> None:
+    """Cross-origin WebSockets and DNS-rebound Host names are refused; the page itself loads."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    _, console, _ = drone
+    port = int(console.url.rsplit(":", 1)[1].strip("/"))
+    with pytest.raises(InvalidStatus, match="403"):
+        connect(f"ws://127.0.0.1:{port}/ws", origin="http://evil.example", open_timeout=5)
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    conn.request("GET", "/", headers={"Host": f"evil.example:{port}"})
+    assert conn.getresponse().status == 403
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    conn.request("GET", "/")
+    response = conn.getresponse()
+    assert response.status == 200 and response.getheader("Content-Type").startswith("text/html")
+    with connect(f"ws://127.0.0.1:{port}/ws", open_timeout=5) as ws:
+        assert json.loads(ws.recv(timeout=5))["type"] == "hello"
+
+
+def test_status_publishing_never_raises(caplog: pytest.LogCaptureFixture) -> None:
+    """A status that cannot be sent is a warning, never an exception into the flight."""
+    channel = OperatorChannel(OperatorConfig(mission_id="nobroker"))  # never connected
+    dets = Detections.empty()
+    status = channel.publish_status(view(), 0, 0.0, dets, interactions=0, training_rounds=0, ap=0)
+    with ThreadPoolExecutor(1) as pool:  # Playwright's sync API holds this thread's loop
+        sent = pool.submit(asyncio.run, status).result(5)
+    assert sent is False
+    assert "status for step 0 not published" in caplog.text

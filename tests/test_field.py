@@ -1,0 +1,62 @@
+"""The whole field workflow against the simulator: survey, annotate in the console, evaluate.
+
+The survey flies the SITL orbit once; ``curiosity annotate`` serves the console, where a scripted
+person in headless chromium boxes the subject of each view; ``curiosity evaluate --scenes``
+then runs the paper's field protocol on the recording. Every hop is the real one (MAVLink,
+MJPEG, MQTT, WebSocket, the page), as a user in the field would run it.
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from browser_operator import CHROMIUM, answer_requests, open_console
+
+from agent.coco import read_document, read_space
+from curiosity_cli import main
+from flight.broker import free_port
+from trainee.boxes import iou
+
+sync_api = pytest.importorskip("playwright.sync_api")
+pytestmark = pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="chromium not installed (scripts/install.sh --test)"
+)
+
+
+def test_survey_annotate_in_the_console_then_evaluate(tmp_path: Path, capsys: Any) -> None:
+    survey = tmp_path / "survey"
+    flags = ["--seed", "5", "--clock-rate", "12", "--settle", "0.05"]
+    assert main(["survey", "--sitl", *flags, "--out", str(survey)]) == 0
+    truth = read_space(survey / "sitl_truth")
+    port = free_port()
+    with sync_api.sync_playwright() as p, ThreadPoolExecutor(1) as pool:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True)
+        page = browser.new_page(viewport={"width": 1180, "height": 720})
+        session = pool.submit(main, ["annotate", str(survey), "--port", str(port)])
+        open_console(page, f"http://127.0.0.1:{port}/")
+        answered = answer_requests(page, truth, session.done)
+        assert session.result(timeout=10) == 0
+        browser.close()
+    assert answered == 30
+    doc = read_document(survey)
+    assert all(img["annotated"] and img["annotated_by"] == "console" for img in doc["images"])
+    # What was drawn in the page is what the recording holds, view by view.
+    recorded = read_space(survey)
+    assert np.array_equal(recorded.has_subject, truth.has_subject)
+    overlaps = [iou(recorded.boxes[v], truth.boxes[v]) for v in np.flatnonzero(truth.has_subject)]
+    assert min(overlaps) > 0.9
+    capsys.readouterr()
+    out = tmp_path / "field"
+    args = ["--scenes", str(survey), "--starts", "2", "--budget", "20", "--out", str(out)]
+    assert main(["evaluate", "--strategies", "orbit,jump7", *args]) == 0
+    results = json.loads((out / "results.json").read_text())
+    for name in ("orbit", "jump7"):
+        episodes = results["strategies"][name]["episodes"]
+        assert [e["start_view"] for e in episodes] == [0, 15]
+        assert {e["scene"] for e in episodes} == {str(survey)}
+    assert "| orbit |" in capsys.readouterr().out
