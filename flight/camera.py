@@ -396,3 +396,14 @@ class OpenCVCamera(_LatestFrameSource):
             if not self._stop.is_set():
                 log.warning("camera %s: read failed; reopening", self.name)
                 self._stop.wait(self._reopen_delay)
+
+
+CameraSource = MjpegCamera | OpenCVCamera
+
+
+def camera_source(url: str) -> CameraSource:
+    """The frame source for a camera URL (``http://``: MJPEG; else cv2.VideoCapture's: an
+    ``rtsp://`` URL, a video file, or a USB camera index given as digits)."""
+    if url.startswith("http://"):
+        return MjpegCamera(url)
+    return OpenCVCamera(int(url) if url.isdigit() else url)

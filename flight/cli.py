@@ -34,6 +34,21 @@ def _host_port(text: str) -> tuple[str, int]:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
 
 
+def add_vehicle_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """Options ``fly`` and ``survey`` share: the simulator, the vehicle, its camera, the orbit
+    and the geofence (``what`` names the command's job in the help texts)."""
+    p.add_argument("--sitl", action="store_true", help=f"start the simulator and {what} it")
+    p.add_argument("--seed", type=int, default=0, help="SITL scene seed")
+    p.add_argument("--clock-rate", type=float, default=5.0, help="SITL sim seconds per wall s")
+    p.add_argument("--connect", help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
+    p.add_argument("--subject", type=_subject, help="orbit centre LAT,LON,ALT_AMSL")
+    p.add_argument("--camera", help="MJPEG URL (http://), RTSP URL, video file or USB index")
+    p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
+    p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
+    p.add_argument("--max-radius", type=float, default=300.0, help="geofence radius from home")
+    p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "fly",
@@ -42,9 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "operator over MQTT when the policy says so; logs to DIR/flight.rrd and "
         "DIR/summary.json. With --sitl, starts the simulator and a broker on loopback.",
     )
-    p.add_argument("--sitl", action="store_true", help="start the simulator and fly it")
-    p.add_argument("--seed", type=int, default=0, help="SITL scene seed")
-    p.add_argument("--clock-rate", type=float, default=5.0, help="SITL sim seconds per wall s")
+    add_vehicle_arguments(p, "fly")
     p.add_argument(
         "--broker",
         choices=("embedded", "mosquitto"),
@@ -62,9 +75,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="V1,V2",
         help="with --sitl: malformed replies the simulated operator sends first",
     )
-    p.add_argument("--connect", help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
-    p.add_argument("--subject", type=_subject, help="orbit centre LAT,LON,ALT_AMSL")
-    p.add_argument("--camera", help="MJPEG stream URL")
     p.add_argument("--mqtt", type=_host_port, help="operator broker HOST:PORT")
     p.add_argument("--mqtt-user", default=None)
     p.add_argument("--mqtt-password", default=None)
@@ -84,15 +94,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="serve the operator console on 127.0.0.1:PORT (with --sitl the simulated "
         "operator is then silent: you answer)",
     )
-    p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
-    p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
     p.add_argument("--steps", type=int, default=12, help="agent steps T")
     p.add_argument("--policy", default="orbit", help="agent|orbit|jumpN|random|histT|uncertainty")
     p.add_argument("--checkpoint", default=None, help="agent checkpoint")
     p.add_argument("--detector", default="fast", help="fast|naive|ssd300")
     p.add_argument("--eval-space", type=Path, default=None, help="exploration space for AP")
-    p.add_argument("--max-radius", type=float, default=300.0, help="geofence radius from home")
-    p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(run=run_fly, subparser=p)
     from flight.survey_cli import register_survey
@@ -101,8 +107,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
-    from agent.orbit import OrbitConfig
-    from flight.geofence import Geofence
     from flight.mission import MissionConfig
     from flight.operator import OperatorConfig
 
@@ -123,30 +127,39 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
         camera=args.camera,
         subject=args.subject,
         out=args.out,
-        orbit=OrbitConfig(distance_m=args.standoff, elevation_deg=args.elevation),
         steps=args.steps,
         policy=args.policy,
         checkpoint=args.checkpoint,
         detector=args.detector,
         operator=operator,
         eval_space=args.eval_space,
-        fence=Geofence(max_radius_m=args.max_radius, max_altitude_m=args.max_altitude),
         mission_id=mission_id,
+        **orbit_and_fence(args),
     )
     values.update(overrides)
     return MissionConfig(**values)
 
 
+def sitl_endpoints(info: dict) -> dict[str, Any]:
+    """Vehicle URL, camera URL and subject of a running ``curiosity sitl``, from the JSON line
+    it printed: what a flight against it needs instead of --connect, --camera and --subject."""
+    return {"connect": info["mavlink"], "camera": info["camera"], "subject": tuple(info["subject"])}
+
+
+def orbit_and_fence(args: argparse.Namespace) -> dict[str, Any]:
+    """The orbit (--standoff, --elevation) and geofence (--max-radius, --max-altitude)."""
+    from agent.orbit import OrbitConfig
+    from flight.geofence import Geofence
+
+    return {
+        "orbit": OrbitConfig(distance_m=args.standoff, elevation_deg=args.elevation),
+        "fence": Geofence(max_radius_m=args.max_radius, max_altitude_m=args.max_altitude),
+    }
+
+
 def sitl_mission_config(args: argparse.Namespace, info: dict, **overrides: Any) -> Any:
-    """The mission against a running ``curiosity sitl``, from the JSON line it printed."""
-    return mission_config(
-        args,
-        connect=info["mavlink"],
-        camera=info["camera"],
-        subject=tuple(info["subject"]),
-        eval_space=Path(info["space"]),
-        **overrides,
-    )
+    """The mission against a running ``curiosity sitl``."""
+    return mission_config(args, **sitl_endpoints(info), eval_space=Path(info["space"]), **overrides)
 
 
 def fly(config: Any) -> dict[str, Any]:

@@ -29,7 +29,7 @@ from agent.env import ACTION_NAMES, AGENT_SIZE, LEFT, REQUEST, RIGHT, STAY, draw
 from agent.orbit import OrbitConfig
 from flight import recording
 from flight.annotations import AnnotationLog
-from flight.camera import MjpegCamera
+from flight.camera import CameraSource, camera_source
 from flight.geofence import Geofence, GeoOrbit, check_geofence
 from flight.operator import OperatorChannel, OperatorConfig, OperatorError, OperatorTimeout
 from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
@@ -45,7 +45,8 @@ class MissionConfig:
     connect: str
     """MAVSDK connection URL, e.g. ``udpin://127.0.0.1:14540``."""
     camera: str
-    """MJPEG stream URL."""
+    """Camera source: an ``http://`` MJPEG stream, an ``rtsp://`` URL, a video file or a USB
+    index (see flight.camera.camera_source)."""
     subject: tuple[float, float, float]
     """Orbit centre: latitude, longitude (deg), altitude AMSL (m)."""
     out: Path
@@ -241,7 +242,7 @@ class Mission:
     async def _step(
         self,
         link: VehicleLink,
-        cam: MjpegCamera,
+        cam: CameraSource,
         channel: OperatorChannel | None,
         step: int,
         frame: Any,
@@ -317,7 +318,7 @@ class Mission:
             pose = await link.goto_and_wait(self.geo.waypoint(self.view))
         self._arrived(-1, pose)
         await self._evaluate()
-        async with MjpegCamera(cfg.camera) as cam:
+        async with camera_source(cfg.camera) as cam:
             frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
             for step in range(cfg.steps):
                 self._prev_view, self._prev_tracked = self.view, self.tracked

@@ -38,7 +38,7 @@ import numpy as np
 from agent.coco import ANNOTATIONS, write_space
 from agent.orbit import OrbitConfig
 from agent.space import ExplorationSpace
-from flight.camera import Frame, MjpegCamera, OpenCVCamera
+from flight.camera import CameraSource, Frame, camera_source
 from flight.geofence import Geofence, GeoOrbit, Waypoint, check_geofence
 from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
 
@@ -86,13 +86,6 @@ class SurveyConfig:
             raise ValueError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
 
 
-def camera_source(url: str) -> MjpegCamera | OpenCVCamera:
-    """The frame source for a camera URL (``http://``: MJPEG; else cv2.VideoCapture's)."""
-    if url.startswith("http://"):
-        return MjpegCamera(url)
-    return OpenCVCamera(int(url) if url.isdigit() else url)
-
-
 def _now_utc() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
@@ -135,7 +128,7 @@ class _Survey:
             },
         }
 
-    async def _capture(self, link: VehicleLink, cam: MjpegCamera | OpenCVCamera, view: int) -> None:
+    async def _capture(self, link: VehicleLink, cam: CameraSource, view: int) -> None:
         """Fly to ``view`` and keep the first frame received after the vehicle settled there.
 
         Only a frame that arrived after the settle is taken: one already buffered may have been
@@ -282,4 +275,4 @@ async def survey(config: SurveyConfig) -> dict[str, Any]:
     return summary
 
 
-__all__ = ["SUMMARY", "SurveyConfig", "SurveyError", "camera_source", "survey"]
+__all__ = ["SUMMARY", "SurveyConfig", "SurveyError", "survey"]

@@ -14,7 +14,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from flight.cli import _subject
+from flight.cli import add_vehicle_arguments, orbit_and_fence, sitl_endpoints
 
 log = logging.getLogger(__name__)
 
@@ -29,26 +29,15 @@ def register_survey(sub: argparse._SubParsersAction) -> None:
         "truth lands in DIR/sitl_truth). Exit status 3: refused by the geofence; 4: the vehicle "
         "link failed; 5: the camera failed (the vehicle is brought home first).",
     )
-    p.add_argument("--sitl", action="store_true", help="start the simulator and survey it")
-    p.add_argument("--seed", type=int, default=0, help="SITL scene seed")
-    p.add_argument("--clock-rate", type=float, default=5.0, help="SITL sim seconds per wall s")
-    p.add_argument("--connect", help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
-    p.add_argument("--subject", type=_subject, help="orbit centre LAT,LON,ALT_AMSL")
-    p.add_argument("--camera", help="MJPEG URL (http://), RTSP URL, video file or USB index")
-    p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
-    p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
+    add_vehicle_arguments(p, "survey")
     p.add_argument("--settle", type=float, default=1.0, help="seconds to settle at each view")
     p.add_argument("--frame-timeout", type=float, default=5.0, help="seconds to wait per frame")
-    p.add_argument("--max-radius", type=float, default=300.0, help="geofence radius from home")
-    p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
     p.add_argument("--out", type=Path, required=True, help="scene directory to create")
     p.set_defaults(run=run_survey, subparser=p)
 
 
 def survey_config(args: argparse.Namespace, **overrides: Any) -> Any:
     """The survey the arguments describe (raises ValueError naming a bad field)."""
-    from agent.orbit import OrbitConfig
-    from flight.geofence import Geofence
     from flight.survey import SurveyConfig
 
     values = dict(
@@ -56,24 +45,17 @@ def survey_config(args: argparse.Namespace, **overrides: Any) -> Any:
         camera=args.camera,
         subject=args.subject,
         out=args.out,
-        orbit=OrbitConfig(distance_m=args.standoff, elevation_deg=args.elevation),
-        fence=Geofence(max_radius_m=args.max_radius, max_altitude_m=args.max_altitude),
         settle_s=args.settle,
         frame_timeout_s=args.frame_timeout,
+        **orbit_and_fence(args),
     )
     values.update(overrides)
     return SurveyConfig(**values)
 
 
 def sitl_survey_config(args: argparse.Namespace, info: dict, **overrides: Any) -> Any:
-    """The survey of a running ``curiosity sitl``, from the JSON line it printed."""
-    return survey_config(
-        args,
-        connect=info["mavlink"],
-        camera=info["camera"],
-        subject=tuple(info["subject"]),
-        **overrides,
-    )
+    """The survey of a running ``curiosity sitl``."""
+    return survey_config(args, **sitl_endpoints(info), **overrides)
 
 
 def survey_sitl(args: argparse.Namespace) -> dict[str, Any]:

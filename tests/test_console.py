@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from browser_operator import CHROMIUM, open_console
 
 from agent.coco import read_document, read_space, set_annotation, write_space
 from agent.space import ExplorationSpace
@@ -35,7 +36,6 @@ from flight.operator import OperatorChannel, OperatorConfig
 from trainee.detector import Detections
 
 sync_api = pytest.importorskip("playwright.sync_api")
-CHROMIUM = "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason="chromium not installed (scripts/install.sh --test)"
 )
@@ -90,20 +90,6 @@ def view(w: int = 160, h: int = 120) -> np.ndarray:
     image = np.full((h, w, 3), 40, np.uint8)
     image[h // 4 : h // 2, w // 3 : w // 2] = (220, 60, 40)
     return image
-
-
-def open_console(page: Any, url: str, timeout_s: float = 60.0) -> None:
-    """Load the page, retrying while the console is still starting (a flight starts it late)."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            page.goto(url, timeout=5000)
-            page.wait_for_selector("#link.ok", timeout=5000)
-            return
-        except sync_api.Error:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.5)
 
 
 def wait_pending(page: Any, n: int, timeout_s: float = 20.0) -> None:
