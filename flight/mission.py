@@ -11,13 +11,11 @@ end, and from a ``finally`` on any error, Ctrl-C or lost link: hold, return and 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import logging
 import math
 import time
 import uuid
-from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +30,7 @@ from flight.annotations import AnnotationLog
 from flight.camera import CameraSource, camera_source
 from flight.geofence import Geofence, GeoOrbit, check_geofence
 from flight.operator import OperatorChannel, OperatorConfig, OperatorError, OperatorTimeout
+from flight.runtime import Timings, ctrl_c
 from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
 from trainee.detector import DETECTION_THRESHOLD, Detections
 
@@ -65,33 +64,6 @@ class MissionConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
     frame_timeout_s: float = 5.0
     mission_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
-
-
-class Timings:
-    """Wall seconds per phase, per occurrence."""
-
-    def __init__(self) -> None:
-        self.samples: dict[str, list[float]] = defaultdict(list)
-
-    @contextlib.contextmanager
-    def phase(self, name: str) -> Any:
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.samples[name].append(time.perf_counter() - t0)
-
-    def summary(self) -> dict[str, dict[str, float]]:
-        return {
-            k: {
-                "count": len(v),
-                "total_s": float(np.sum(v)),
-                "mean_s": float(np.mean(v)),
-                "max_s": float(np.max(v)),
-            }
-            for k, v in self.samples.items()
-            if v
-        }
 
 
 def _leaf(group: BaseExceptionGroup) -> BaseException:
@@ -136,6 +108,7 @@ class Mission:
         self.ap: float | None = None
         self.ap_history: list[float] = []
         self.safe_state = "not flown"
+        self.interrupted = False
         self.completed_steps = 0
         self.rec: Any = None
         self.annotations: AnnotationLog | None = None
@@ -321,6 +294,8 @@ class Mission:
         async with camera_source(cfg.camera) as cam:
             frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
             for step in range(cfg.steps):
+                if self.interrupted:  # the cancellation was swallowed on its way: end here
+                    raise asyncio.CancelledError("Ctrl-C")
                 self._prev_view, self._prev_tracked = self.view, self.tracked
                 frame = await self._step(link, cam, channel, step, frame)
         self.safe_state = "mission complete"
@@ -345,6 +320,20 @@ class Mission:
                 watcher.cancel()
 
     async def run(self) -> dict[str, Any]:
+        """Fly the mission; Ctrl-C (SIGINT) ends it safely and raises KeyboardInterrupt."""
+
+        def interrupt() -> None:
+            self.interrupted = True
+
+        with ctrl_c(interrupt):
+            try:
+                return await self._run()
+            except asyncio.CancelledError:
+                if self.interrupted:
+                    raise KeyboardInterrupt from None
+                raise
+
+    async def _run(self) -> dict[str, Any]:
         cfg = self.config
         cfg.out.mkdir(parents=True, exist_ok=True)
         self.rec = recording.open_recording(cfg.out, cfg.mission_id)
