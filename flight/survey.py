@@ -33,6 +33,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from agent.coco import ANNOTATIONS, write_space
@@ -45,6 +46,7 @@ from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
 log = logging.getLogger(__name__)
 
 SUMMARY = "survey.json"
+PARTIAL = "partial"
 
 
 class SurveyError(RuntimeError):
@@ -201,6 +203,19 @@ class _Survey:
         log.info("survey of %d views written to %s", n, path)
         return path
 
+    def write_partial(self) -> Path | None:
+        """After a failure: the frames captured so far as PARTIAL/view_NN.png (not a scene:
+        too few views), so that a flight cut short still leaves what it saw."""
+        if not self.frames:
+            return None
+        partial = Path(self.config.out) / PARTIAL
+        partial.mkdir(parents=True, exist_ok=True)
+        for view, frame in zip(self.views, self.frames, strict=True):
+            bgr = cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)
+            cv2.imwrite(str(partial / f"view_{view['view']:02d}.png"), bgr)
+        log.warning("%d views captured before the failure kept in %s", len(self.frames), partial)
+        return partial
+
     async def _fly(self, link: VehicleLink) -> None:
         cfg = self.config
         self.home = await link.wait_healthy()
@@ -253,7 +268,8 @@ async def survey(config: SurveyConfig) -> dict[str, Any]:
 
     Raises what stopped it (flight.geofence.GeofenceError before arming, flight.vehicle_link
     LinkError, flight.camera.CameraTimeout, SurveyError) after the vehicle was made safe;
-    ``out/survey.json`` says how far it got either way.
+    ``out/survey.json`` says how far it got either way, and the frames of a survey cut short
+    are kept in ``out/partial``.
     """
     out = Path(config.out)
     if (out / ANNOTATIONS).exists():
@@ -265,6 +281,8 @@ async def survey(config: SurveyConfig) -> dict[str, Any]:
         await state.run()
     except BaseException as exc:
         state.faults.append(f"{type(exc).__name__}: {exc}")
+        if not (out / ANNOTATIONS).exists():
+            state.write_partial()
         log.error("survey stopped: %s: %s (vehicle: %s)", type(exc).__name__, exc, state.safe_state)
         raise
     finally:

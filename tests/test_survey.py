@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import shutil
 import socket
 from pathlib import Path
@@ -209,3 +210,55 @@ def test_per_image_extras_are_written_kept_by_answers_and_never_clash(tmp_path: 
     assert images[2]["annotated"] is True and images[2]["frame_id"] == 102
     with pytest.raises(ValueError, match="overwrite"):
         write_space(space, tmp_path / "t", extras=[{"azimuth_deg": 1.0}] * 30)
+
+
+def test_a_survey_cut_short_keeps_what_it_captured(tmp_path: Path) -> None:
+    """The vehicle vanishes mid-orbit: the error names the link, the frames flown stay."""
+    import asyncio
+
+    from flight.survey import PARTIAL, SurveyConfig, survey
+    from flight.vehicle_link import LinkConfig, LinkError
+
+    out = tmp_path / "cut"
+    with running_sitl(SitlProcessConfig(seed=2, clock_rate=float(CLOCK_RATE))) as sitl:
+        info = sitl.info
+        config = SurveyConfig(
+            connect=info["mavlink"],
+            camera=info["camera"],
+            subject=tuple(info["subject"]),
+            out=out,
+            settle_s=0.05,
+            frame_timeout_s=2.0,
+            link=LinkConfig(command_timeout_s=1.0, link_timeout_s=1.5),
+        )
+
+        captured: list[str] = []
+        handler = logging.Handler()
+        handler.emit = lambda record: captured.append(record.getMessage())  # type: ignore[method-assign]
+        survey_log = logging.getLogger("flight.survey")
+        level, survey_log.level = survey_log.level, logging.INFO
+        survey_log.addHandler(handler)
+
+        async def survey_and_kill() -> None:
+            async def killer() -> None:  # once view 3 is captured, the vehicle vanishes
+                while not any(m.startswith("view 3:") for m in captured):
+                    await asyncio.sleep(0.05)
+                sitl.kill()
+
+            kill = asyncio.create_task(killer())
+            try:
+                await asyncio.wait_for(survey(config), 90.0)
+            finally:
+                kill.cancel()
+
+        try:
+            with pytest.raises((LinkError, TimeoutError)):
+                asyncio.run(survey_and_kill())
+        finally:
+            survey_log.removeHandler(handler)
+            survey_log.setLevel(level)
+    summary = json.loads((out / "survey.json").read_text())
+    assert 4 <= summary["views"] < 30 and summary["faults"]
+    kept = sorted(p.name for p in (out / PARTIAL).glob("*.png"))
+    assert kept == [f"view_{v['view']:02d}.png" for v in summary["per_view"]]
+    assert not (out / "annotations.json").exists()  # too few views to be a scene
