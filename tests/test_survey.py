@@ -236,7 +236,8 @@ def test_a_survey_cut_short_keeps_what_it_captured(tmp_path: Path) -> None:
         handler = logging.Handler()
         handler.emit = lambda record: captured.append(record.getMessage())  # type: ignore[method-assign]
         survey_log = logging.getLogger("flight.survey")
-        level, survey_log.level = survey_log.level, logging.INFO
+        level = survey_log.level
+        survey_log.setLevel(logging.INFO)
         survey_log.addHandler(handler)
 
         async def survey_and_kill() -> None:
