@@ -9,9 +9,9 @@ Each COCO image carries extra fields: ``azimuth_deg``, ``visible_fraction`` (nul
 as for real imagery) and ``annotated`` (absent means true). A surveyed orbit is written with
 ``annotated: false`` on every view until the operator has answered for it (``set_annotation``),
 because "no box" must mean "the operator saw no subject", never "nobody looked yet". ``info``
-holds the scene's metadata. Reading validates everything
-and names the file and field at fault, because a recording is usually made once, in the field,
-and a silent misread would corrupt every evaluation run on it.
+holds the scene's metadata. Reading validates everything and names the file and field at fault,
+because a recording is usually made once, in the field, and a silent misread would corrupt
+every evaluation run on it.
 """
 
 from __future__ import annotations
