@@ -115,7 +115,7 @@ def behaviour(
 def scene_loader(config: dict[str, Any]) -> Callable[[dict[str, Any]], ExplorationSpace]:
     """``space_of`` for the results of ``curiosity evaluate`` run with ``config``: recorded scenes
     are loaded, simulated ones re-rendered from their seeds (cached: strategies share them)."""
-    from agent.coco import read_space
+    from agent.evaluate import check_scenes
     from sitl.scene import render_space
     from sitl.world import SceneConfig
 
@@ -124,9 +124,9 @@ def scene_loader(config: dict[str, Any]) -> Callable[[dict[str, Any]], Explorati
 
     def space_of(episode: dict[str, Any]) -> ExplorationSpace:
         key = episode["scene"] or episode["scene_seed"]
-        if key not in cache:
+        if key not in cache:  # recorded scenes load exactly as the evaluation loaded them
             cache[key] = (
-                read_space(Path(episode["scene"]))
+                check_scenes((key,), scene.orbit.n_views, scene.image_size)[key]
                 if episode["scene"]
                 else render_space(scene, int(episode["scene_seed"]))
             )

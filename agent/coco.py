@@ -96,14 +96,31 @@ def coco_document(
     }
 
 
-def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
-    """Replace ``path`` so that a crash leaves the old or the new file, never half of one."""
+def fsync_dir(directory: Path) -> None:
+    """Make a rename in ``directory`` durable (the entry, not just the file, must reach disk)."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Replace ``path`` durably: a crash leaves the old file or the new one, never half of one.
+
+    Operator answers are written this way (here and in flight/annotations.py): they are made
+    once, by a person, and cannot be regenerated."""
     tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w") as f:
-        f.write(json.dumps(doc, indent=1))
+    with tmp.open("wb") as f:
+        f.write(data)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
+    write_atomic(path, json.dumps(doc, indent=1).encode())
 
 
 def write_space(

@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from agent.coco import CATEGORY, coco_annotation
+from agent.coco import CATEGORY, coco_annotation, fsync_dir, write_atomic
 from flight.operator import OperatorAnswer
 from trainee.boxes import validate_box, xywh_to_xyxy
 
@@ -41,25 +41,6 @@ SUBDIR = "annotations"
 ANSWERS = "answers.jsonl"
 ANNOTATIONS = "annotations.json"
 IMAGE_DIR = "images"
-
-
-def _fsync_dir(directory: Path) -> None:
-    """Make a rename in ``directory`` durable (the entry, not just the file, must reach disk)."""
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 class AnnotationLog:
@@ -106,7 +87,7 @@ class AnnotationLog:
         ok, buf = cv2.imencode(f".{self.image_format}", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         if not ok:
             raise OSError(f"could not encode {name}")
-        _write_atomic(self.root / name, buf.tobytes())  # 1. the view
+        write_atomic(self.root / name, buf.tobytes())  # 1. the view
         entry = {
             "version": 1,
             "request_id": answer.request_id,
@@ -135,7 +116,7 @@ class AnnotationLog:
             f.flush()
             os.fsync(f.fileno())
         if new_file:
-            _fsync_dir(self.root)
+            fsync_dir(self.root)
 
     def coco_document(self) -> dict[str, Any]:
         """COCO of all entries: one image per answer, a "subject" box for each visible one."""
@@ -166,7 +147,7 @@ class AnnotationLog:
 
     def _write_coco(self) -> None:
         data = json.dumps(self.coco_document(), indent=1, allow_nan=False).encode()
-        _write_atomic(self.annotations_path, data)
+        write_atomic(self.annotations_path, data)
 
     def _read_lines(self) -> list[dict[str, Any]]:
         """Entries of answers.jsonl; a torn final line is cut off the file, a bad one skipped."""
