@@ -193,7 +193,12 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--learning-starts", "learning_starts", "non_negative", 2000, "transitions before updates"),
     ("--train-every", "train_every", "positive", 32, "env steps per gradient update"),
     ("--target-update-every", "target_update_every", "positive", 500, "updates per target copy"),
+    ("--epsilon-start", "epsilon_start", "float", 1.0, "exploration rate at the first episode"),
+    ("--epsilon-end", "epsilon_end", "float", 0.1, "exploration rate after the decay"),
     ("--epsilon-fraction", "epsilon_fraction", "float", 0.4, "episodes fraction of eps decay"),
+    ("--guides", "guides", "names", (), "rule strategies that play guided episodes (comma list)"),
+    ("--guide-fraction", "guide_fraction", "float", 0.0, "share of episodes a guide plays"),
+    ("--init-from", "init_from", "str", None, "start from this checkpoint's network"),
     ("--curriculum", "curriculum", "range", (10, 20), "obstacles at first and last episode"),
     ("--eval-every", "eval_every", "non_negative", 100, "episodes between evaluations (0: off)"),
     ("--eval-episodes", "eval_episodes", "positive", 5, "held-out episodes per evaluation"),
@@ -204,9 +209,17 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
 )
 
 
+def parse_names(text: str) -> tuple[str, ...]:
+    """A comma-separated list of names, e.g. ``ask2stay20gap10,ask3stay30gap8``."""
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected comma-separated names, got {text!r}")
+    return names
+
+
 def register_train(sub: argparse._SubParsersAction) -> None:
     types = {"positive": positive_int, "non_negative": non_negative_int, "float": float,
-             "range": parse_range, "str": str}  # fmt: skip
+             "range": parse_range, "str": str, "names": parse_names}  # fmt: skip
     t = sub.add_parser(
         "train",
         help="train the curiosity agent (recurrent double dueling DQN)",
@@ -218,7 +231,9 @@ def register_train(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--out", type=Path, required=True, help="output directory")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     for flag, _field, kind, default, text in TRAIN_OPTIONS:
-        shown = "-".join(map(str, default)) if isinstance(default, tuple) else default
+        sep = "," if kind == "names" else "-"
+        shown = sep.join(map(str, default)) if isinstance(default, tuple) else default
+        shown = "none" if shown in ("", None) else shown
         t.add_argument(flag, type=types[kind], default=None, help=f"{text} (default {shown})")
     t.add_argument("--no-rerun", action="store_true", help="do not write train.rrd")
     t.set_defaults(run=run_train, subparser=t)

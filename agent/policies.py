@@ -16,7 +16,9 @@ Two stronger references the paper did not have:
 - ``uncertainty``: active learning's uncertainty (margin) sampling; move and train while
   tracked, and when the track is lost, ask only if the detector is unsure of the current view;
 - ``oracle``: privileged look-ahead that tries asking and moving on a copy of the trainee and
-  takes the best reward over a short horizon: a reference ceiling, not a deployable strategy.
+  takes the best reward over a short horizon: a reference ceiling, not a deployable strategy;
+- ``askAstayKgapG``: a hand-written rule (ask at most A times, train K rounds on each answer,
+  then sweep on the track), which also guides the agent's exploration in training.
 """
 
 from __future__ import annotations
@@ -95,6 +97,43 @@ class JumpPolicy:
             self._moves = 0
             return REQUEST
         self._moves += 1
+        return RIGHT
+
+
+class AskStayPolicy:
+    """Ask, train ``stays`` rounds on the answer, then move right training on the track; once
+    the track is lost and ``gap`` moves have passed since the last ask, ask again, at most
+    ``asks`` times in all.
+
+    The paper's reward pays for AP and charges for asks, and on our scenes a few asks, each
+    trained on many times, earn far more of it than any sweeping baseline. Epsilon-greedy
+    exploration almost never strings together an ask and twenty stays, so episodes of these
+    rules are mixed into training (``TrainConfig.guides``) to show the learner such sequences.
+    """
+
+    def __init__(self, asks: int, stays: int, gap: int) -> None:
+        if asks < 1 or stays < 0 or gap < 0:
+            raise ValueError(f"need asks >= 1, stays >= 0, gap >= 0; got {asks}, {stays}, {gap}")
+        self.asks, self.stays, self.gap = asks, stays, gap
+        self.name = f"ask{asks}stay{stays}gap{gap}"
+
+    def reset(self, seed: int | None = None) -> None:
+        self._asked = 0
+        self._stayed = 0
+        self._moves: int | None = None  # moves since the last ask; None: not asked yet
+
+    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+        is_tracked = tracked(observation)
+        may_ask = self._moves is None or self._moves >= self.gap
+        if not is_tracked and self._asked < self.asks and may_ask:
+            self._asked += 1
+            self._stayed, self._moves = 0, 0
+            return REQUEST
+        if is_tracked and self._stayed < self.stays:
+            self._stayed += 1
+            return STAY
+        if self._moves is not None:
+            self._moves += 1
         return RIGHT
 
 
@@ -244,8 +283,8 @@ def _agent_network(path: str) -> Any:
 
 
 def make_policy(name: str, env: OrbitEnv | None = None, checkpoint: str | None = None) -> Policy:
-    """A policy by strategy name: random, orbit, jumpN, histT, uncertainty, oracle or agent
-    (the learned agent, from ``checkpoint`` or the shipped weights)."""
+    """A policy by strategy name: random, orbit, jumpN, histT, askAstayKgapG, uncertainty,
+    oracle or agent (the learned agent, from ``checkpoint`` or the shipped weights)."""
     if name == "agent":
         from agent.agent_policy import AgentPolicy
 
@@ -266,10 +305,13 @@ def make_policy(name: str, env: OrbitEnv | None = None, checkpoint: str | None =
         return OraclePolicy(env)
     if m := re.fullmatch(r"jump(\d+)", name):
         return JumpPolicy(int(m.group(1)))
+    if m := re.fullmatch(r"ask(\d+)stay(\d+)gap(\d+)", name):
+        return AskStayPolicy(*(int(v) for v in m.groups()))
     if m := re.fullmatch(r"hist(-?\d*\.?\d+)", name):
         return HistogramPolicy(float(m.group(1)))
     raise ValueError(
-        f"unknown strategy {name!r}: use random, orbit, jumpN, histT, uncertainty, oracle or agent"
+        f"unknown strategy {name!r}: use random, orbit, jumpN, histT, askAstayKgapG, "
+        "uncertainty, oracle or agent"
     )
 
 

@@ -35,9 +35,16 @@ import torch
 from tqdm import tqdm
 
 from agent.agent_policy import observation_tensors
-from agent.checkpoint import TRAINING_KEYS, load_checkpoint, restore_rng, save_checkpoint
+from agent.checkpoint import (
+    TRAINING_KEYS,
+    load_checkpoint,
+    network_from_checkpoint,
+    restore_rng,
+    save_checkpoint,
+)
 from agent.dqn import QNetwork, allowed_actions, masked, td_loss
 from agent.env import EnvConfig, OrbitEnv
+from agent.policies import Policy, make_policy
 from agent.replay import SequenceReplay
 from agent.train_log import TrainLog
 from agent.training_support import (
@@ -87,6 +94,17 @@ class TrainConfig:
     epsilon_end: float = 0.1
     epsilon_fraction: float = 0.4
     """Epsilon falls linearly from start to end over this fraction of the episodes, then stays."""
+    guides: tuple[str, ...] = ()
+    """Rule strategies (``make_policy`` names such as ``ask2stay20gap10``) that play a share of
+    the training episodes in the agent's place; each guided episode draws one and plays it
+    without exploration noise (a random ask is one the rule never makes up for). Q-learning is
+    off-policy, so the learner values their sequences as well as its own: epsilon-greedy alone
+    almost never strings together an ask and the twenty stays that make it pay."""
+    guide_fraction: float = 0.0
+    """Share of the training episodes played by a guide (0: the paper's exploration alone)."""
+    init_from: str | None = None
+    """A checkpoint (or exported policy) whose network starts this run in place of a random
+    initialisation: a second training stage. The replay and optimizer start empty."""
     curriculum: tuple[int, int] = (10, 20)
     """Obstacle level at the first and the last episode, linear in between (paper: 10 -> 20)."""
     curriculum_spread: int = 2
@@ -138,6 +156,15 @@ class TrainConfig:
             raise ValueError("need 0 < epsilon_fraction <= 1 and 0 <= gamma <= 1")
         if min(self.curriculum) < 0 or self.curriculum_spread < 0 or self.eval_every < 0:
             raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
+        if not 0.0 <= self.guide_fraction <= 1.0:
+            raise ValueError(f"guide_fraction must be in [0, 1], got {self.guide_fraction}")
+        if self.guide_fraction > 0 and not self.guides:
+            raise ValueError("guides must name at least one strategy when guide_fraction > 0")
+        for name in self.guides:
+            if name in ("agent", "oracle"):
+                raise ValueError(f"guides must be rule strategies, got {name!r}")
+            make_policy(name)  # ValueError names an unknown strategy
+        object.__setattr__(self, "guides", tuple(str(v) for v in self.guides))
         object.__setattr__(self, "curriculum", tuple(int(v) for v in self.curriculum))
         object.__setattr__(self, "eval_n_obs", tuple(int(v) for v in self.eval_n_obs))
 
@@ -171,6 +198,19 @@ def episode_seeds(config: TrainConfig, episode: int) -> tuple[int, int]:
     episode alone, so that any round of any run (resumed or not) sees the same episodes."""
     rng = np.random.default_rng([config.seed, episode])
     return int(rng.integers(2**31 - 1)), int(rng.integers(*SCENE_SEEDS))
+
+
+def guide_for(config: TrainConfig, episode: int) -> Policy | None:
+    """The rule that plays ``episode`` (reset for it), or None where the agent plays: a
+    function of the run seed and the episode alone, like the episode's scene."""
+    if not config.guides:
+        return None
+    rng = np.random.default_rng([config.seed, episode, 1])
+    if rng.random() >= config.guide_fraction:
+        return None
+    guide = make_policy(config.guides[int(rng.integers(len(config.guides)))])
+    guide.reset(seed=int(rng.integers(2**31 - 1)))
+    return guide
 
 
 def reset_arguments(
@@ -226,6 +266,11 @@ def train(
             counters.update(state["counters"])
             restore_rng(state["rng"], rng)
             log.info("resumed %s at episode %d", ckpt_path, counters["episode"])
+        elif config.init_from is not None:
+            init = Path(config.init_from)
+            q_net.load_state_dict(network_from_checkpoint(load_checkpoint(init), init).state_dict())
+            target.load_state_dict(q_net.state_dict())
+            log.info("network initialised from %s", config.init_from)
         train_log = TrainLog(
             out_dir, recording_id, counters["episode"] if resume else None, rerun=config.rerun
         )
@@ -280,10 +325,13 @@ def train(
                 first = counters["episode"]
                 ids = list(range(first, min(first + config.n_envs, config.episodes)))
                 round_start = time.perf_counter()
-                obs, staged, results = [], [[] for _ in ids], [None] * len(ids)
+                obs, infos, staged, results = [], [], [[] for _ in ids], [None] * len(ids)
+                guides = [guide_for(config, e) for e in ids]
                 for j, e in enumerate(ids):
                     reset_seed, options = reset_arguments(config, e, fixed_space)
-                    obs.append(envs[j].reset(seed=reset_seed, options=options)[0])
+                    o, info = envs[j].reset(seed=reset_seed, options=options)
+                    obs.append(o)
+                    infos.append(info)
                 returns, lstm_state, losses = [0.0] * len(ids), None, []
                 while any(r is None for r in results):
                     if stop.requested:
@@ -296,12 +344,16 @@ def train(
                     for j, e in enumerate(ids):
                         if results[j] is not None:
                             continue  # this episode is over: it waits for the round's end
-                        explore = rng.random() < epsilon_at(config, e)
                         choices = torch.nonzero(allowed[j]).flatten().tolist()
-                        action = choices[int(rng.integers(len(choices)))] if explore else greedy[j]
+                        if guides[j] is not None:
+                            action = guides[j].act(obs[j], infos[j])
+                        elif rng.random() < epsilon_at(config, e):
+                            action = choices[int(rng.integers(len(choices)))]
+                        else:
+                            action = greedy[j]
                         next_obs, r, terminated, truncated, info = envs[j].step(action)
                         staged[j].append((obs[j], action, r, terminated))
-                        obs[j], returns[j] = next_obs, returns[j] + r
+                        obs[j], infos[j], returns[j] = next_obs, info, returns[j] + r
                         counters["env_steps"] += 1
                         counters["credit"] += 1
                         if terminated or truncated:
@@ -339,6 +391,7 @@ def train(
                             **results[j],
                             "episode": e,
                             "epsilon": epsilon_at(config, e),
+                            "guided": int(guides[j] is not None),
                             "loss": float(np.mean(losses)) if losses else float("nan"),
                             "n_obs_lo": lo,
                             "n_obs_hi": hi,
@@ -376,4 +429,12 @@ def train(
     return ckpt_path
 
 
-__all__ = ["TrainConfig", "episode_seeds", "epsilon_at", "n_obs_at", "reset_arguments", "train"]
+__all__ = [
+    "TrainConfig",
+    "episode_seeds",
+    "epsilon_at",
+    "guide_for",
+    "n_obs_at",
+    "reset_arguments",
+    "train",
+]

@@ -28,6 +28,7 @@ TRAIN_FIELDS = (
     "truncated",
     "loss",
     "epsilon",
+    "guided",
     "n_obs_lo",
     "n_obs_hi",
     "scene_seed",
