@@ -270,8 +270,8 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(f"{flag}: {exc}")
     try:
         path = train(config, args.out, resume=args.resume)
-    except CheckpointError as exc:
-        parser.error(f"--resume: {exc}")
+    except CheckpointError as exc:  # without --resume only --init-from reads a checkpoint
+        parser.error(f"{'--resume' if args.resume else '--init-from'}: {exc}")
     print(path)
     return 0
 

@@ -37,6 +37,7 @@ from tqdm import tqdm
 from agent.agent_policy import observation_tensors
 from agent.checkpoint import (
     TRAINING_KEYS,
+    CheckpointError,
     load_checkpoint,
     network_from_checkpoint,
     restore_rng,
@@ -268,7 +269,13 @@ def train(
             log.info("resumed %s at episode %d", ckpt_path, counters["episode"])
         elif config.init_from is not None:
             init = Path(config.init_from)
-            q_net.load_state_dict(network_from_checkpoint(load_checkpoint(init), init).state_dict())
+            start = network_from_checkpoint(load_checkpoint(init), init)
+            if start.lstm_hidden != config.lstm_hidden:
+                raise CheckpointError(
+                    f"{init}: its network has lstm_hidden {start.lstm_hidden}, "
+                    f"this run {config.lstm_hidden}"
+                )
+            q_net.load_state_dict(start.state_dict())
             target.load_state_dict(q_net.state_dict())
             log.info("network initialised from %s", config.init_from)
         train_log = TrainLog(

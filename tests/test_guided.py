@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from agent.checkpoint import load_checkpoint
+from agent.checkpoint import CheckpointError, load_checkpoint
 from agent.env import REQUEST, RIGHT, STAY
 from agent.policies import AskStayPolicy, make_policy
 from agent.train import TrainConfig, guide_for, train
@@ -76,11 +76,16 @@ def test_bad_guides_are_refused(changes: dict, message: str) -> None:
         TrainConfig(**changes)
 
 
-def test_cli_names_a_bad_guide(tmp_path: Path, capsys) -> None:
+@pytest.mark.parametrize(
+    ("args", "flag"),
+    [(["--guides", "dragon", "--guide-fraction", "1"], "--guides"),
+     (["--init-from", "missing.pt", "--episodes", "1"], "--init-from")],
+)  # fmt: skip
+def test_cli_names_the_bad_option(tmp_path: Path, capsys, args: list[str], flag: str) -> None:
     with pytest.raises(SystemExit) as exit_info:
-        main(["train", "--out", str(tmp_path), "--guides", "dragon", "--guide-fraction", "1"])
+        main(["train", "--out", str(tmp_path / "run"), *args])
     assert exit_info.value.code == 2
-    assert "--guides" in capsys.readouterr().err
+    assert flag in capsys.readouterr().err
 
 
 def tiny(**changes: object) -> TrainConfig:
@@ -114,3 +119,11 @@ def test_guided_episodes_follow_the_rule_and_a_warm_start_keeps_the_network(
     for name, value in trained["network"].items():
         assert torch.equal(value, second["network"][name]), name
         assert torch.equal(value, second["target"][name]), name
+
+
+def test_a_warm_start_that_does_not_fit_is_refused_naming_the_file(tmp_path: Path) -> None:
+    first = train(tiny(episodes=1, n_envs=1), tmp_path / "a", progress=False)
+    with pytest.raises(CheckpointError, match=r"checkpoint\.pt: its network has lstm_hidden 16"):
+        train(tiny(init_from=str(first), lstm_hidden=32), tmp_path / "b", progress=False)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        train(tiny(init_from=str(tmp_path / "none.pt")), tmp_path / "c", progress=False)
