@@ -198,6 +198,8 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--epsilon-fraction", "epsilon_fraction", "float", 0.4, "episodes fraction of eps decay"),
     ("--guides", "guides", "names", (), "rule strategies that play guided episodes (comma list)"),
     ("--guide-fraction", "guide_fraction", "float", 0.0, "share of episodes a guide plays"),
+    ("--demo-weight", "demo_weight", "float", 0.0, "DQfD margin-loss weight on guided steps"),
+    ("--demo-margin", "demo_margin", "float", 0.8, "DQfD margin of the guide's action"),
     ("--init-from", "init_from", "str", None, "start from this checkpoint's network"),
     ("--curriculum", "curriculum", "range", (10, 20), "obstacles at first and last episode"),
     ("--eval-every", "eval_every", "non_negative", 100, "episodes between evaluations (0: off)"),

@@ -140,24 +140,56 @@ def sequence_loss(
     first ``T // 2`` steps of every episode, where the agent makes its first request, would
     never be trained.
     """
-    b, t = actions.shape
-    mask = latter_half_mask(t, b).to(q.device)
-    if exact_start is not None:
-        mask = torch.maximum(mask, exact_start.to(mask.dtype).reshape(b, 1).expand(b, t))
-    mask = mask * valid.to(mask.dtype)
+    mask = trained_steps(valid, exact_start)
     q_taken = q.gather(2, actions.long().unsqueeze(2)).squeeze(2)
     losses = F.smooth_l1_loss(q_taken, targets, reduction="none")
     return (losses * mask).sum() / mask.sum().clamp(min=1.0)
 
 
+def trained_steps(valid: torch.Tensor, exact_start: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, T) float mask of the steps a sequence's loss covers: the latter half, or all steps
+    of a sequence that starts at its episode's first step; never padding."""
+    b, t = valid.shape
+    mask = latter_half_mask(t, b).to(valid.device)
+    if exact_start is not None:
+        mask = torch.maximum(mask, exact_start.to(mask.dtype).reshape(b, 1).expand(b, t))
+    return mask * valid.to(mask.dtype)
+
+
+def margin_loss(
+    q: torch.Tensor,
+    actions: torch.Tensor,
+    steps: torch.Tensor,
+    allowed: torch.Tensor,
+    margin: float,
+) -> torch.Tensor:
+    """DQfD's large-margin loss (Hester et al. 2018) over the (B, T) ``steps`` mask:
+    ``max_a [Q(s, a) + margin (a != a_E)] - Q(s, a_E)``, the maxima over ``allowed`` actions.
+
+    It is zero once the demonstrated action a_E leads every other by ``margin``: TD learning
+    alone spreads a rare good sequence's value thinly, this makes the greedy action follow it.
+    """
+    q_taken = q.gather(2, actions.long().unsqueeze(2)).squeeze(2)
+    penalty = torch.full_like(q, margin).scatter_(2, actions.long().unsqueeze(2), 0.0)
+    best = masked(q + penalty, allowed).amax(dim=2)
+    return ((best - q_taken) * steps).sum() / steps.sum().clamp(min=1.0)
+
+
 def td_loss(
-    online: QNetwork, target: QNetwork, batch: dict[str, torch.Tensor], gamma: float
+    online: QNetwork,
+    target: QNetwork,
+    batch: dict[str, torch.Tensor],
+    gamma: float,
+    demo_weight: float = 0.0,
+    demo_margin: float = 0.8,
 ) -> torch.Tensor:
     """The loss of one replay batch (see :class:`agent.replay.SequenceReplay.sample`).
 
     Both networks run once over the T + 1 observations of each sequence from a zero state:
     steps 0..T-1 give Q(s_t, a_t), steps 1..T give the next-state values, so the next state's
-    LSTM state is the one that followed the sequence's own past, as at acting time.
+    LSTM state is the one that followed the sequence's own past, as at acting time. With
+    ``demo_weight`` > 0 the :func:`margin_loss` of the demonstrated steps (``batch["demo"]``)
+    is added with that weight.
     """
     obs, pos = batch["obs"], batch["position"]
     q_all, _ = online(obs, pos)
@@ -171,9 +203,16 @@ def td_loss(
         gamma,
         allowed_actions(obs[:, 1:]),
     )
-    return sequence_loss(
+    loss = sequence_loss(
         q_all[:, :-1], batch["action"], targets, batch["valid"], batch.get("exact_start")
     )
+    if demo_weight > 0.0:
+        steps = trained_steps(batch["demo"], batch.get("exact_start"))
+        allowed = allowed_actions(obs[:, :-1])
+        loss = loss + demo_weight * margin_loss(
+            q_all[:, :-1], batch["action"], steps, allowed, demo_margin
+        )
+    return loss
 
 
 __all__ = [
@@ -183,7 +222,9 @@ __all__ = [
     "allowed_actions",
     "double_q_targets",
     "latter_half_mask",
+    "margin_loss",
     "masked",
     "sequence_loss",
     "td_loss",
+    "trained_steps",
 ]

@@ -23,7 +23,11 @@ from typing import Any
 import numpy as np
 
 IMAGE_SHAPE = (84, 84, 5)
-_ARRAYS = ("image", "position", "action", "reward", "done", "transition", "episode", "step")
+_ARRAYS = (
+    "image", "position", "action", "reward", "done", "transition", "episode", "step", "demo",
+)  # fmt: skip
+_OPTIONAL = ("demo",)
+"""Arrays that replay files written before them lack (they load as zeros)."""
 
 
 class SequenceReplay:
@@ -48,6 +52,8 @@ class SequenceReplay:
         """Episode id of each slot; -1: never written."""
         self.step = np.zeros(capacity_steps, dtype=np.int32)
         """Index of the slot within its episode."""
+        self.demo = np.zeros(capacity_steps, dtype=bool)
+        """True where the action was a guide's (a demonstration), not the agent's own."""
         self.pos = 0
         self.size = 0
 
@@ -74,19 +80,25 @@ class SequenceReplay:
         return i
 
     def add(
-        self, obs: dict[str, np.ndarray], action: int, reward: float, done: bool, episode_id: int
+        self,
+        obs: dict[str, np.ndarray],
+        action: int,
+        reward: float,
+        done: bool,
+        episode_id: int,
+        demo: bool = False,
     ) -> None:
-        """Store one transition: observation s_t, then action a_t, reward r_t and whether the
-        episode terminated (not merely truncated) after it."""
+        """Store one transition: observation s_t, then action a_t, reward r_t, whether the
+        episode terminated (not merely truncated) after it, and whether a guide chose a_t."""
         i = self._write(obs, episode_id)
         self.action[i], self.reward[i], self.done[i] = action, reward, done
-        self.transition[i] = True
+        self.transition[i], self.demo[i] = True, demo
 
     def add_final(self, obs: dict[str, np.ndarray], episode_id: int) -> None:
         """Store an episode's last observation (the next observation of its last transition)."""
         i = self._write(obs, episode_id)
         self.action[i], self.reward[i], self.done[i] = 0, 0.0, False
-        self.transition[i] = False
+        self.transition[i] = self.demo[i] = False
 
     # -- sampling ------------------------------------------------------------------------------
     def _trainable(self, idx: np.ndarray) -> np.ndarray:
@@ -102,7 +114,7 @@ class SequenceReplay:
         less than ``seq_len // 2`` steps before: such a run starts from the true zero LSTM state
         (``exact_start``) and is trained on every step, so early steps are trained as often as
         later ones. Returns ``obs`` (B, L+1, 84, 84, 5) uint8, ``position`` (B, L+1, 1) float32,
-        ``action`` (B, L) int64, ``reward``, ``done`` and ``valid`` (B, L) float32,
+        ``action`` (B, L) int64, ``reward``, ``done``, ``valid`` and ``demo`` (B, L) float32,
         ``exact_start`` (B,) bool and ``start`` (B,) slot indices.
         """
         n_ok = int(self._trainable(np.arange(self.size)).sum()) if self.size else 0
@@ -140,6 +152,7 @@ class SequenceReplay:
             "reward": np.where(valid, self.reward[idx[:, :-1]], 0.0).astype(np.float32),
             "done": np.where(valid, self.done[idx[:, :-1]], False).astype(np.float32),
             "valid": valid.astype(np.float32),
+            "demo": (valid & self.demo[idx[:, :-1]]).astype(np.float32),
             "exact_start": exact,
             "start": start.astype(np.int64),
         }
@@ -165,6 +178,9 @@ class SequenceReplay:
             )
         for name in _ARRAYS:
             array = getattr(self, name)
+            if name in _OPTIONAL and name not in state:
+                array[:] = 0
+                continue
             if state[name].shape != (size, *array.shape[1:]):
                 raise ValueError(f"replay array {name!r} has shape {state[name].shape}")
             array[:size] = state[name]
@@ -185,7 +201,8 @@ class SequenceReplay:
         own checks (``extra`` included)."""
         with np.load(Path(path), allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
-        missing = [k for k in (*_ARRAYS, "meta", "obs_shape") if k not in arrays]
+        required = [k for k in _ARRAYS if k not in _OPTIONAL]
+        missing = [k for k in (*required, "meta", "obs_shape") if k not in arrays]
         if missing:
             raise ValueError(f"{path}: not a replay file (missing {missing})")
         self.load_state_dict(arrays)

@@ -103,6 +103,11 @@ class TrainConfig:
     almost never strings together an ask and the twenty stays that make it pay."""
     guide_fraction: float = 0.0
     """Share of the training episodes played by a guide (0: the paper's exploration alone)."""
+    demo_weight: float = 0.0
+    """Weight of DQfD's large-margin loss on the guides' steps (Hester et al. 2018; 0: off, so
+    their episodes are plain off-policy data); DQfD uses 1."""
+    demo_margin: float = 0.8
+    """Margin by which the guide's action must lead the others' Q values (DQfD: 0.8)."""
     init_from: str | None = None
     """A checkpoint (or exported policy) whose network starts this run in place of a random
     initialisation: a second training stage. The replay and optimizer start empty."""
@@ -159,6 +164,8 @@ class TrainConfig:
             raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
         if not 0.0 <= self.guide_fraction <= 1.0:
             raise ValueError(f"guide_fraction must be in [0, 1], got {self.guide_fraction}")
+        if self.demo_weight < 0.0 or self.demo_margin < 0.0:
+            raise ValueError("demo_weight and demo_margin must be >= 0")
         if self.guide_fraction > 0 and not self.guides:
             raise ValueError("guides must name at least one strategy when guide_fraction > 0")
         for name in self.guides:
@@ -313,7 +320,9 @@ def train(
 
         def update() -> float:
             batch = to_tensors(replay.sample(config.batch, rng))
-            loss = td_loss(q_net, target, batch, config.gamma)
+            loss = td_loss(
+                q_net, target, batch, config.gamma, config.demo_weight, config.demo_margin
+            )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(q_net.parameters(), config.max_grad_norm)
@@ -386,7 +395,7 @@ def train(
                 for j, e in enumerate(ids):
                     *transitions, final = staged[j]
                     for o, a, r, d in transitions:
-                        replay.add(o, a, r, d, episode_id=e)
+                        replay.add(o, a, r, d, episode_id=e, demo=guides[j] is not None)
                     replay.add_final(final, episode_id=e)
                 counters["episode"] += len(ids)
                 elapsed = time.perf_counter() - round_start

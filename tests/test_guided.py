@@ -10,9 +10,12 @@ import pytest
 import torch
 
 from agent.checkpoint import CheckpointError, load_checkpoint
+from agent.dqn import QNetwork, margin_loss, td_loss
 from agent.env import REQUEST, RIGHT, STAY
 from agent.policies import AskStayPolicy, make_policy
+from agent.replay import SequenceReplay
 from agent.train import TrainConfig, guide_for, train
+from agent.training_support import to_tensors
 from curiosity_cli import main
 
 
@@ -127,3 +130,52 @@ def test_a_warm_start_that_does_not_fit_is_refused_naming_the_file(tmp_path: Pat
         train(tiny(init_from=str(first), lstm_hidden=32), tmp_path / "b", progress=False)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         train(tiny(init_from=str(tmp_path / "none.pt")), tmp_path / "c", progress=False)
+
+
+def test_margin_loss_by_hand() -> None:
+    # One step, Q = (1, 3, 2, 0), the guide took action 2 (Q 2): the best of Q + margin
+    # elsewhere is action 1 at 3 + 0.8, so the loss is 3.8 - 2 = 1.8. Once the guide's action
+    # leads every other by the margin it is 0; masked actions do not count.
+    q = torch.tensor([[[1.0, 3.0, 2.0, 0.0]]])
+    action = torch.tensor([[2]])
+    steps = torch.ones(1, 1)
+    allowed = torch.ones(1, 1, 4, dtype=torch.bool)
+    assert margin_loss(q, action, steps, allowed, 0.8).item() == pytest.approx(1.8)
+    leading = torch.tensor([[[1.0, 1.1, 2.0, 0.0]]])
+    assert margin_loss(leading, action, steps, allowed, 0.8).item() == pytest.approx(0.0)
+    allowed[..., 1] = False  # now action 0 is the best rival: 1.5 + 0.8 - 2
+    q[..., 0] = 1.5
+    assert margin_loss(q, action, steps, allowed, 0.8).item() == pytest.approx(0.3)
+    assert margin_loss(q, action, torch.zeros(1, 1), allowed, 0.8).item() == 0.0
+
+
+def test_replay_marks_demonstrations_and_reads_older_files(tmp_path: Path) -> None:
+    replay = SequenceReplay(100, seq_len=4)
+    for episode, demo in ((0, False), (1, True)):
+        for t in range(6):
+            replay.add(state(t % 2 == 0), RIGHT, 0.0, t == 5, episode_id=episode, demo=demo)
+        replay.add_final(state(False), episode_id=episode)
+    batch = replay.sample(64, np.random.default_rng(0))
+    episode_of = replay.episode[batch["start"]]
+    assert (batch["demo"][episode_of == 1] == batch["valid"][episode_of == 1]).all()
+    assert not batch["demo"][episode_of == 0].any()
+    replay.save(tmp_path / "r.npz")
+    older = {k: v for k, v in np.load(tmp_path / "r.npz").items() if k != "demo"}
+    np.savez(tmp_path / "old.npz", **older)
+    again = SequenceReplay(100, seq_len=4)
+    again.load(tmp_path / "old.npz")
+    assert not again.demo.any() and again.transitions == replay.transitions
+
+
+def test_td_loss_adds_the_margin_loss_on_demonstrated_steps() -> None:
+    replay = SequenceReplay(100, seq_len=4)
+    for t in range(8):
+        replay.add(state(True), STAY, 0.1, t == 7, episode_id=0, demo=True)
+    replay.add_final(state(True), episode_id=0)
+    batch = to_tensors(replay.sample(4, np.random.default_rng(0)))
+    net = QNetwork(16)
+    plain = td_loss(net, net, batch, 0.99)
+    assert td_loss(net, net, batch, 0.99, demo_weight=0.0) == plain
+    assert td_loss(net, net, batch, 0.99, demo_weight=1.0) > plain  # the margin is not met yet
+    batch["demo"] = torch.zeros_like(batch["demo"])
+    assert td_loss(net, net, batch, 0.99, demo_weight=1.0) == plain
