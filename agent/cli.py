@@ -238,6 +238,13 @@ def register_train(sub: argparse._SubParsersAction) -> None:
         shown = "none" if shown in ("", None) else shown
         t.add_argument(flag, type=types[kind], default=None, help=f"{text} (default {shown})")
     t.add_argument("--no-rerun", action="store_true", help="do not write train.rrd")
+    t.add_argument(
+        "--stop-after",
+        type=positive_int,
+        default=None,
+        help="stop with a checkpoint once this many episodes are done, as if interrupted "
+        "(the schedules still follow --episodes); --resume continues",
+    )
     t.set_defaults(run=run_train, subparser=t)
 
 
@@ -271,7 +278,7 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         flag = next((o[0] for o in TRAIN_OPTIONS if o[1] == field), "options")
         parser.error(f"{flag}: {exc}")
     try:
-        path = train(config, args.out, resume=args.resume)
+        path = train(config, args.out, resume=args.resume, stop_after=args.stop_after)
     except CheckpointError as exc:  # without --resume only --init-from reads a checkpoint
         parser.error(f"{'--resume' if args.resume else '--init-from'}: {exc}")
     print(path)

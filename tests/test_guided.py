@@ -179,3 +179,12 @@ def test_td_loss_adds_the_margin_loss_on_demonstrated_steps() -> None:
     assert td_loss(net, net, batch, 0.99, demo_weight=1.0) > plain  # the margin is not met yet
     batch["demo"] = torch.zeros_like(batch["demo"])
     assert td_loss(net, net, batch, 0.99, demo_weight=1.0) == plain
+
+
+def test_cli_stop_after_ends_early_with_a_checkpoint(tmp_path: Path) -> None:
+    args = ["train", "--out", str(tmp_path), "--episodes", "3", "--n-envs", "1", "--budget", "4",
+            "--fixed-scene", "4242", "--curriculum", "0-0", "--batch", "2", "--seq-len", "4",
+            "--learning-starts", "4", "--replay-steps", "200", "--eval-every", "0",
+            "--threads", "1", "--no-rerun", "--stop-after", "2"]  # fmt: skip
+    assert main(args) == 0
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["counters"]["episode"] == 2
