@@ -14,6 +14,11 @@ run interrupted mid-round resumes from the round's start exactly (the state at t
 kept in memory for this). Ctrl-C stops at the next step and writes that checkpoint; a second
 Ctrl-C stops at once, and still writes it unless the replay was half updated.
 
+Guided exploration (not in the paper): with ``guides`` a share of the episodes is played by a
+hand-written rule instead of the agent, and with ``demo_weight`` DQfD's large-margin loss makes
+the greedy action follow the rule's where TD learning does not argue otherwise. ``init_from``
+starts a second stage from a first stage's network.
+
 Seeds: training scene seeds lie in [1,000,000, 9,000,000), drawn per episode from the run seed
 and the episode index, away from ``curiosity evaluate``'s scenes (session seed s uses
 s * 1000 + i; session 0 is the test set) and from pretraining's (>= 10,000,000). The periodic
