@@ -167,7 +167,7 @@ def margin_loss(
     ``max_a [Q(s, a) + margin (a != a_E)] - Q(s, a_E)``, the maxima over ``allowed`` actions.
 
     It is zero once the demonstrated action a_E leads every other by ``margin``: TD learning
-    alone spreads a rare good sequence's value thinly, this makes the greedy action follow it.
+    alone spreads a rare good sequence's value thinly; this makes the greedy action follow it.
     """
     q_taken = q.gather(2, actions.long().unsqueeze(2)).squeeze(2)
     penalty = torch.full_like(q, margin).scatter_(2, actions.long().unsqueeze(2), 0.0)

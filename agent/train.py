@@ -110,7 +110,8 @@ class TrainConfig:
     """Share of the training episodes played by a guide (0: the paper's exploration alone)."""
     demo_weight: float = 0.0
     """Weight of DQfD's large-margin loss on the guides' steps (Hester et al. 2018; 0: off, so
-    their episodes are plain off-policy data); DQfD uses 1."""
+    their episodes are plain off-policy data); DQfD uses 1. At 1 with the ask-and-stay rules
+    the agent learned only the rules' start, ask once and stay (README: guided training)."""
     demo_margin: float = 0.8
     """Margin by which the guide's action must lead the others' Q values (DQfD: 0.8)."""
     init_from: str | None = None
