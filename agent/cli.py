@@ -112,7 +112,7 @@ def run_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from agent.bench import BenchConfig, bench_trainee
     from trainee.factory import DETECTORS
 
-    names = tuple(n.strip() for n in args.detectors.split(",") if n.strip())
+    names = split_names(args.detectors)
     unknown = [n for n in names if n not in DETECTORS]
     if unknown or not names:
         parser.error(f"--detectors: unknown {unknown or 'none given'}; choose from {DETECTORS}")
@@ -130,7 +130,7 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     from agent.report import format_table, write_results
     from trainee.factory import DETECTORS
 
-    strategies = tuple(n.strip() for n in args.strategies.split(",") if n.strip())
+    strategies = split_names(args.strategies)
     if not strategies:
         parser.error("--strategies: none given")
     if args.detector not in DETECTORS:
@@ -211,9 +211,14 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
 )
 
 
+def split_names(text: str) -> tuple[str, ...]:
+    """The names of a comma-separated list, blanks dropped (possibly none)."""
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
 def parse_names(text: str) -> tuple[str, ...]:
-    """A comma-separated list of names, e.g. ``ask2stay20gap10,ask3stay30gap8``."""
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    """argparse type: a comma-separated list of at least one name, e.g. ``ask2stay20gap10``."""
+    names = split_names(text)
     if not names:
         raise argparse.ArgumentTypeError(f"expected comma-separated names, got {text!r}")
     return names

@@ -192,6 +192,7 @@ def td_loss(
     is added with that weight.
     """
     obs, pos = batch["obs"], batch["position"]
+    allowed = allowed_actions(obs)
     q_all, _ = online(obs, pos)
     with torch.no_grad():
         q_target_all, _ = target(obs, pos)
@@ -201,16 +202,15 @@ def td_loss(
         batch["reward"],
         batch["done"],
         gamma,
-        allowed_actions(obs[:, 1:]),
+        allowed[:, 1:],
     )
     loss = sequence_loss(
         q_all[:, :-1], batch["action"], targets, batch["valid"], batch.get("exact_start")
     )
     if demo_weight > 0.0:
         steps = trained_steps(batch["demo"], batch.get("exact_start"))
-        allowed = allowed_actions(obs[:, :-1])
         loss = loss + demo_weight * margin_loss(
-            q_all[:, :-1], batch["action"], steps, allowed, demo_margin
+            q_all[:, :-1], batch["action"], steps, allowed[:, :-1], demo_margin
         )
     return loss
 

@@ -366,10 +366,10 @@ def train(
                     for j, e in enumerate(ids):
                         if results[j] is not None:
                             continue  # this episode is over: it waits for the round's end
-                        choices = torch.nonzero(allowed[j]).flatten().tolist()
                         if guides[j] is not None:
                             action = guides[j].act(obs[j], infos[j])
                         elif rng.random() < epsilon_at(config, e):
+                            choices = torch.nonzero(allowed[j]).flatten().tolist()
                             action = choices[int(rng.integers(len(choices)))]
                         else:
                             action = greedy[j]

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_training import tiny_config
 
 from agent.agent_policy import AgentPolicy
 from agent.checkpoint import (
@@ -165,16 +166,6 @@ def test_td_loss_runs_on_a_replay_batch(net: QNetwork) -> None:
 
 
 # -- checkpoints and the policy ----------------------------------------------------------------
-def tiny_config(**changes: object) -> TrainConfig:
-    """A run of seconds: a fixed obstacle-free scene, a short budget, small batches."""
-    base = dict(
-        episodes=4, n_envs=1, budget=5, fixed_scene=4242, curriculum=(0, 0), curriculum_spread=0,
-        batch=2, seq_len=4, lstm_hidden=16, learning_starts=4, train_every=2,
-        target_update_every=3, replay_steps=200, eval_every=0, checkpoint_every=1, threads=1,
-    )  # fmt: skip
-    return TrainConfig(**{**base, **changes})
-
-
 def test_checkpoint_round_trip_and_policy(tmp_path: Path, net: QNetwork) -> None:
     optimizer = torch.optim.Adam(net.parameters())
     counters = {"episode": 3, "env_steps": 7, "updates": 1, "credit": 0}

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_training import tiny_config
 
 from agent.checkpoint import CheckpointError, load_checkpoint
 from agent.dqn import QNetwork, margin_loss, td_loss
@@ -92,14 +93,9 @@ def test_cli_names_the_bad_option(tmp_path: Path, capsys, args: list[str], flag:
 
 
 def tiny(**changes: object) -> TrainConfig:
-    """Seconds of training on a fixed obstacle-free scene (see tests/test_dqn.py)."""
-    base = dict(
-        episodes=2, n_envs=2, budget=8, fixed_scene=4242, curriculum=(0, 0), curriculum_spread=0,
-        batch=2, seq_len=4, lstm_hidden=16, learning_starts=4, train_every=2,
-        target_update_every=3, replay_steps=400, eval_every=0, checkpoint_every=10, threads=1,
-        rerun=False,
-    )  # fmt: skip
-    return TrainConfig(**{**base, **changes})
+    """Two episodes side by side, a checkpoint only at the end, no Rerun recording."""
+    base = dict(episodes=2, n_envs=2, budget=8, replay_steps=400, checkpoint_every=10, rerun=False)
+    return tiny_config(**{**base, **changes})
 
 
 def test_guided_episodes_follow_the_rule_and_a_warm_start_keeps_the_network(
