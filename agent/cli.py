@@ -21,9 +21,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "objectness detector: the base model (P_0) every episode starts from.",
     )
     p.add_argument(
-        "--scenes", type=positive_int, default=60, help="scenes to render (30 views each)"
+        "--scenes", type=positive_int, default=150, help="scenes to render (30 views each)"
     )
-    p.add_argument("--steps", type=positive_int, default=3000, help="gradient steps")
+    p.add_argument("--steps", type=positive_int, default=6000, help="gradient steps")
+    p.add_argument(
+        "--view-weight",
+        type=float,
+        default=None,
+        help="weight of the cross-view consistency loss (0: off; default: PretrainConfig's)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of scenes, sampling and init")
     p.add_argument(
         "--out",
@@ -100,8 +106,10 @@ def run_pretrain(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     from trainee.weights import BUILTIN
 
     torch.set_num_threads(2)
+    view = {} if args.view_weight is None else {"view_weight": args.view_weight}
     config = PretrainDataConfig(
-        scenes=args.scenes, pretrain=PretrainConfig(steps=args.steps, seed=args.seed)
+        scenes=args.scenes,
+        pretrain=PretrainConfig(steps=args.steps, seed=args.seed, **view),
     )
     path = run_pretraining(config, args.out or BUILTIN)
     print(path)

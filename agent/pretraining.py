@@ -24,13 +24,15 @@ log = logging.getLogger(__name__)
 SEED_OFFSET = 10_000_000
 """Pretraining scene ``i`` is drawn from seed ``SEED_OFFSET + i``."""
 KINDS = (*SUBJECTS, *OBSTACLES)
+MAX_OBJECTS = 1000
+"""Instance ids are ``scene * MAX_OBJECTS + object index``: unique while a scene has fewer."""
 
 
 @dataclass(frozen=True)
 class PretrainDataConfig:
     """Which procedural views the base detector learns from."""
 
-    scenes: int = 60
+    scenes: int = 150
     """Scenes rendered (30 views each)."""
     n_obs: tuple[int, int] = (5, 20)
     """Obstacle count range of the scenes."""
@@ -46,7 +48,7 @@ class PretrainDataConfig:
 
 def build_data(config: PretrainDataConfig) -> PretrainData:
     """Render the pretraining scenes; every visible object of every view is a labelled box."""
-    images, boxes, kinds, colours = [], [], [], []
+    images, boxes, kinds, colours, instances, scenes = [], [], [], [], [], []
     for i in tqdm(range(config.scenes), desc="render", unit="scene", mininterval=2.0):
         seed = SEED_OFFSET + config.pretrain.seed * 100_000 + i
         decoys = i % (config.max_decoys + 1)
@@ -63,7 +65,9 @@ def build_data(config: PretrainDataConfig) -> PretrainData:
             boxes.append(b[ok])
             kinds.append(kind_ids[ok])
             colours.append(rgb[ok])
-    return PretrainData(np.stack(images), boxes, kinds, colours)
+            instances.append(i * MAX_OBJECTS + np.flatnonzero(ok))
+            scenes.append(i)
+    return PretrainData(np.stack(images), boxes, kinds, colours, instances, np.array(scenes))
 
 
 def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
@@ -81,5 +85,6 @@ def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
         "n_obs": list(config.n_obs),
         "image_size": config.image_size,
         "seed": config.pretrain.seed,
+        "view_weight": config.pretrain.view_weight,
     }
     return save_centernet(backbone, head, out, meta)

@@ -1,0 +1,56 @@
+"""How much AP a base model lets each strategy reach: a quick probe of trainee settings.
+
+    python scripts/probe_trainee.py --weights builtin old.pt --episodes 30 --seed 500 \
+        --strategies ask1stay99gap0,ask2stay50gap10,jump10,orbit
+
+Runs the strategies on the same episodes (the evaluation harness's plan for ``--seed``) with
+the fast trainee built from each weights file, and prints one line per pair: P_0, P_T, sum u
+and ITB, averaged as ``curiosity evaluate`` averages them. Rules and baselines only need the
+observation, so this compares base models without training an agent on each. Pretraining
+variants come from ``curiosity pretrain --out FILE``; the weights shipped before the
+consistency loss are ``git show 58fd252:trainee/weights/centernet.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from agent.env import OrbitEnv
+from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
+from agent.policies import make_policy
+from trainee.fast import CenterNetConfig, CenterNetDetector
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--weights", nargs="+", default=["builtin"], help="files, or builtin")
+    parser.add_argument("--strategies", default="ask1stay99gap0,ask2stay50gap10,jump10,orbit")
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=500)
+    parser.add_argument("--budget", type=int, default=100)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    config = EvalConfig(seed=args.seed, episodes=args.episodes, budget=args.budget)
+    plan = plan_episodes(config)
+    for weights in args.weights:
+        detector = CenterNetDetector(CenterNetConfig(weights=weights))
+        env = OrbitEnv(config.env_config(), detector=detector)
+        for strategy in args.strategies.split(","):
+            start = time.perf_counter()
+            episodes = [
+                run_episode(strategy, env, make_policy(strategy, env), item) for item in plan
+            ]
+            s = summarize(episodes, args.budget)
+            print(
+                f"{weights}  {strategy:16s}  P_0 {s['P_0']:.3f}  P_T {s['P_T']:.3f}  "
+                f"sum_u {s['sum_u']:.2f}  ITB {s['itb']:.4f}  "
+                f"({time.perf_counter() - start:.0f} s)",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
