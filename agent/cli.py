@@ -195,6 +195,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--budget", "budget", "positive", 100, "time budget T per episode"),
     ("--w-p", "w_p", "float", 0.8, "learning-reward weight w_p"),
     ("--lr", "lr", "float", 1e-4, "Adam learning rate"),
+    ("--stored-state", "stored_state", "bool", False, "replay the acting LSTM state (R2D2)"),
     ("--batch", "batch", "positive", 16, "sequences per update"),
     ("--seq-len", "seq_len", "positive", 16, "steps per sequence (first half: burn-in)"),
     ("--replay-steps", "replay_steps", "positive", 30_000, "replay capacity (35 KB a step)"),
@@ -232,9 +233,19 @@ def parse_names(text: str) -> tuple[str, ...]:
     return names
 
 
+def parse_bool(text: str) -> bool:
+    """argparse type: yes/no, true/false, on/off or 1/0."""
+    value = {"yes": True, "true": True, "on": True, "1": True,
+             "no": False, "false": False, "off": False, "0": False}.get(text.lower())  # fmt: skip
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected yes or no, got {text!r}")
+    return value
+
+
 def register_train(sub: argparse._SubParsersAction) -> None:
     types = {"positive": positive_int, "non_negative": non_negative_int, "float": float,
-             "range": parse_range, "str": str, "names": parse_names}  # fmt: skip
+             "range": parse_range, "str": str, "names": parse_names,
+             "bool": parse_bool}  # fmt: skip
     t = sub.add_parser(
         "train",
         help="train the curiosity agent (recurrent double dueling DQN)",

@@ -185,7 +185,8 @@ def td_loss(
 ) -> torch.Tensor:
     """The loss of one replay batch (see :class:`agent.replay.SequenceReplay.sample`).
 
-    Both networks run once over the T + 1 observations of each sequence from a zero state:
+    Both networks run once over the T + 1 observations of each sequence, from the stored LSTM
+    state where the batch has one (``state_h``, ``state_c``: R2D2) and from zeros otherwise:
     steps 0..T-1 give Q(s_t, a_t), steps 1..T give the next-state values, so the next state's
     LSTM state is the one that followed the sequence's own past, as at acting time. With
     ``demo_weight`` > 0 the :func:`margin_loss` of the demonstrated steps (``batch["demo"]``)
@@ -193,9 +194,12 @@ def td_loss(
     """
     obs, pos = batch["obs"], batch["position"]
     allowed = allowed_actions(obs)
-    q_all, _ = online(obs, pos)
+    state = None
+    if "state_h" in batch:
+        state = (batch["state_h"].unsqueeze(0), batch["state_c"].unsqueeze(0))
+    q_all, _ = online(obs, pos, state)
     with torch.no_grad():
-        q_target_all, _ = target(obs, pos)
+        q_target_all, _ = target(obs, pos, state)
     targets = double_q_targets(
         q_all[:, 1:].detach(),
         q_target_all[:, 1:],

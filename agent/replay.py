@@ -12,6 +12,12 @@ Episodes must be added whole and in order (the trainer stages each environment's
 adds it when the episode ends, so parallel environments never interleave in the buffer).
 Memory is dominated by the uint8 images: 84 * 84 * 5 = 35 KB a step, about 1 GB for the
 default 30,000 steps.
+
+With ``state_size`` > 0 the buffer also keeps the LSTM state (h, c) the acting network had
+before each step, and a sampled run comes with the state at its first step: R2D2's stored
+recurrent state (Kapturowski et al. 2019). A run drawn mid-episode then starts from what the
+agent actually remembered there, not from zeros, so what the LSTM carries from further back
+than the run (stays made, asks spent) reaches the loss. Another 2 KB a step at 256 units.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ _ARRAYS = (
     "image", "position", "action", "reward", "done", "transition", "episode", "step", "demo",
 )  # fmt: skip
 _OPTIONAL = ("demo",)
+_STATE = ("state_h", "state_c")
 """Arrays that replay files written before them lack (they load as zeros)."""
 
 
@@ -34,13 +41,20 @@ class SequenceReplay:
     """Ring buffer of ``capacity_steps`` slots sampled as runs of ``seq_len`` transitions."""
 
     def __init__(
-        self, capacity_steps: int = 30_000, seq_len: int = 16, obs_shape: tuple = IMAGE_SHAPE
+        self,
+        capacity_steps: int = 30_000,
+        seq_len: int = 16,
+        obs_shape: tuple = IMAGE_SHAPE,
+        state_size: int = 0,
     ) -> None:
         if seq_len < 2 or capacity_steps <= seq_len:
             raise ValueError(
                 f"need seq_len >= 2 and capacity > seq_len, got {seq_len}, {capacity_steps}"
             )
+        if state_size < 0:
+            raise ValueError(f"state_size must be >= 0, got {state_size}")
         self.capacity, self.seq_len, self.obs_shape = capacity_steps, seq_len, tuple(obs_shape)
+        self.state_size = state_size
         self.image = np.zeros((capacity_steps, *self.obs_shape), dtype=np.uint8)
         self.position = np.zeros(capacity_steps, dtype=np.float32)
         self.action = np.zeros(capacity_steps, dtype=np.int8)
@@ -54,6 +68,10 @@ class SequenceReplay:
         """Index of the slot within its episode."""
         self.demo = np.zeros(capacity_steps, dtype=bool)
         """True where the action was a guide's (a demonstration), not the agent's own."""
+        self.state_h = np.zeros((capacity_steps, state_size), dtype=np.float32)
+        self.state_c = np.zeros((capacity_steps, state_size), dtype=np.float32)
+        """The acting network's LSTM state before each step (zeros at an episode's start, and
+        for an episode's final observation)."""
         self.pos = 0
         self.size = 0
 
@@ -87,18 +105,26 @@ class SequenceReplay:
         done: bool,
         episode_id: int,
         demo: bool = False,
+        state: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """Store one transition: observation s_t, then action a_t, reward r_t, whether the
-        episode terminated (not merely truncated) after it, and whether a guide chose a_t."""
+        episode terminated (not merely truncated) after it, and whether a guide chose a_t.
+        ``state``: the (h, c) the acting network held before s_t, each (state_size,); needed
+        exactly when the buffer keeps states."""
+        if (state is None) != (self.state_size == 0):
+            raise ValueError(f"this replay keeps LSTM states of size {self.state_size}")
         i = self._write(obs, episode_id)
         self.action[i], self.reward[i], self.done[i] = action, reward, done
         self.transition[i], self.demo[i] = True, demo
+        if state is not None:
+            self.state_h[i], self.state_c[i] = state
 
     def add_final(self, obs: dict[str, np.ndarray], episode_id: int) -> None:
         """Store an episode's last observation (the next observation of its last transition)."""
         i = self._write(obs, episode_id)
         self.action[i], self.reward[i], self.done[i] = 0, 0.0, False
         self.transition[i] = self.demo[i] = False
+        self.state_h[i] = self.state_c[i] = 0.0
 
     # -- sampling ------------------------------------------------------------------------------
     def _trainable(self, idx: np.ndarray) -> np.ndarray:
@@ -115,7 +141,8 @@ class SequenceReplay:
         (``exact_start``) and is trained on every step, so early steps are trained as often as
         later ones. Returns ``obs`` (B, L+1, 84, 84, 5) uint8, ``position`` (B, L+1, 1) float32,
         ``action`` (B, L) int64, ``reward``, ``done``, ``valid`` and ``demo`` (B, L) float32,
-        ``exact_start`` (B,) bool and ``start`` (B,) slot indices.
+        ``exact_start`` (B,) bool and ``start`` (B,) slot indices; where the buffer keeps LSTM
+        states, also ``state_h`` and ``state_c`` (B, state_size) at each run's first step.
         """
         n_ok = int(self._trainable(np.arange(self.size)).sum()) if self.size else 0
         if n_ok == 0:
@@ -145,7 +172,9 @@ class SequenceReplay:
         image = self.image[idx]
         image[~same] = 0
         position = np.where(same, self.position[idx], 0.0).astype(np.float32)
+        states = {name: getattr(self, name)[start] for name in _STATE} if self.state_size else {}
         return {
+            **states,
             "obs": image,
             "position": position[..., None],
             "action": np.where(valid, self.action[idx[:, :-1]], 0).astype(np.int64),
@@ -161,22 +190,25 @@ class SequenceReplay:
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to continue exactly: the filled slots and the write position."""
         n = self.size
-        state = {name: getattr(self, name)[:n] for name in _ARRAYS}
-        meta = (self.capacity, self.seq_len, self.pos, self.size)
+        state = {name: getattr(self, name)[:n] for name in (*_ARRAYS, *_STATE)}
+        meta = (self.capacity, self.seq_len, self.pos, self.size, self.state_size)
         state["meta"] = np.array(meta, dtype=np.int64)
         state["obs_shape"] = np.array(self.obs_shape, dtype=np.int64)
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` output into a buffer of the same capacity and shape."""
-        capacity, seq_len, pos, size = (int(v) for v in state["meta"])
+        meta = [int(v) for v in state["meta"]]
+        capacity, seq_len, pos, size = meta[:4]
+        state_size = meta[4] if len(meta) > 4 else 0  # files from before stored states
         shape = tuple(int(v) for v in state["obs_shape"])
-        if (capacity, seq_len, shape) != (self.capacity, self.seq_len, self.obs_shape):
+        ours = (self.capacity, self.seq_len, self.obs_shape, self.state_size)
+        if (capacity, seq_len, shape, state_size) != ours:
             raise ValueError(
-                f"replay of capacity {capacity}, seq_len {seq_len}, obs {shape} does not fit "
-                f"this buffer ({self.capacity}, {self.seq_len}, {self.obs_shape})"
+                f"replay of capacity {capacity}, seq_len {seq_len}, obs {shape}, LSTM state "
+                f"{state_size} does not fit this buffer {ours}"
             )
-        for name in _ARRAYS:
+        for name in (*_ARRAYS, *(_STATE if state_size else ())):
             array = getattr(self, name)
             if name in _OPTIONAL and name not in state:
                 array[:] = 0

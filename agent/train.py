@@ -84,6 +84,11 @@ class TrainConfig:
     seq_len: int = 16
     """Steps per sequence; the first half only warms up the LSTM state (burn-in)."""
     lstm_hidden: int = 256
+    stored_state: bool = False
+    """Replay keeps the acting LSTM state of every step and each sampled sequence starts from
+    it (R2D2, Kapturowski et al. 2019) instead of zeros. From zeros, nothing further back than
+    a sequence's own 16 steps can inform a value: a policy that must count its stays or its
+    asks cannot be learned, though it acts on whole episodes from one state."""
     replay_steps: int = 30_000
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000
@@ -237,6 +242,19 @@ def reset_arguments(
     return reset_seed, {"scene_seed": scene_seed, "n_obs": n_obs_at(config, episode)}
 
 
+def stored_states(
+    lstm_state: tuple[torch.Tensor, torch.Tensor] | None, n: int, size: int
+) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Each environment's (h, c) before this step, for the replay (None where it keeps none)."""
+    if size == 0:
+        return [None] * n
+    if lstm_state is None:
+        zeros = np.zeros(size, dtype=np.float32)
+        return [(zeros, zeros)] * n
+    h, c = (t[0].numpy().copy() for t in lstm_state)
+    return [(h[j], c[j]) for j in range(n)]
+
+
 def train(
     config: TrainConfig,
     out_dir: Path,
@@ -261,7 +279,8 @@ def train(
         q_net = QNetwork(config.lstm_hidden)
         target = copy.deepcopy(q_net)
         optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr)
-        replay = SequenceReplay(config.replay_steps, config.seq_len)
+        state_size = config.lstm_hidden if config.stored_state else 0
+        replay = SequenceReplay(config.replay_steps, config.seq_len, state_size=state_size)
         counters = {"episode": 0, "env_steps": 0, "updates": 0, "credit": 0}
         recording_id = str(np.random.default_rng([config.seed, 2**20]).bytes(16).hex())
         if resume:
@@ -359,6 +378,7 @@ def train(
                     if stop.requested:
                         raise KeyboardInterrupt
                     images, positions = observation_tensors(obs)
+                    before = stored_states(lstm_state, len(ids), state_size)
                     with torch.no_grad():
                         q, lstm_state = q_net(images, positions, lstm_state)
                     allowed = allowed_actions(images[:, 0])
@@ -374,7 +394,7 @@ def train(
                         else:
                             action = greedy[j]
                         next_obs, r, terminated, truncated, info = envs[j].step(action)
-                        staged[j].append((obs[j], action, r, terminated))
+                        staged[j].append((obs[j], action, r, terminated, before[j]))
                         obs[j], infos[j], returns[j] = next_obs, info, returns[j] + r
                         counters["env_steps"] += 1
                         counters["credit"] += 1
@@ -400,8 +420,8 @@ def train(
                 replay_dirty = True
                 for j, e in enumerate(ids):
                     *transitions, final = staged[j]
-                    for o, a, r, d in transitions:
-                        replay.add(o, a, r, d, episode_id=e, demo=guides[j] is not None)
+                    for o, a, r, d, h_c in transitions:
+                        replay.add(o, a, r, d, e, demo=guides[j] is not None, state=h_c)
                     replay.add_final(final, episode_id=e)
                 counters["episode"] += len(ids)
                 elapsed = time.perf_counter() - round_start

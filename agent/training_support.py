@@ -131,7 +131,9 @@ def load_training_state(
     Refuses (CheckpointError, naming the file) a config that differs in a field outside
     ``resumable``: the resumed run would not be the run that was stopped.
     """
-    stored, current = _plain(state["config"]), _plain(asdict(config))
+    # Fields added since the run started take their defaults, which is what that run used.
+    current = _plain(asdict(config))
+    stored = {**_plain(asdict(type(config)())), **_plain(state["config"])}
     changed = sorted(k for k in current if stored.get(k) != current[k] and k not in resumable)
     if changed:
         detail = ", ".join(f"{k}: {stored.get(k)!r} -> {current[k]!r}" for k in changed)

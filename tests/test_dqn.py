@@ -157,6 +157,47 @@ def test_replay_state_round_trip(tmp_path: Path) -> None:
         SequenceReplay(41, seq_len=4).load(tmp_path / "replay.npz")
 
 
+def test_stored_states_replay_what_the_acting_network_remembered(net: QNetwork) -> None:
+    # R2D2: a run sampled mid-episode starts from the acting LSTM state, so the network sees
+    # there exactly the Q values it computed while acting, not those of a fresh start.
+    replay = SequenceReplay(200, seq_len=4, state_size=32)
+    with pytest.raises(ValueError, match="keeps LSTM states"):
+        replay.add(obs_of(0, 0), 0, 0.0, False, episode_id=0)
+    acted = {}
+    for e, n in enumerate([9, 12]):
+        state = None
+        for t in range(n):
+            o = obs_of(e, t)
+            image = torch.from_numpy(o["image"])[None, None]
+            with torch.no_grad():
+                zeros = torch.zeros(1, 1, 32)
+                h, c = (zeros, zeros) if state is None else state
+                q, state = net(image, torch.from_numpy(o["position"])[None, None], (h, c))
+            acted[(e, t)] = q[0, 0]
+            replay.add(o, t % 4, 0.0, t == n - 1, e, state=(h[0, 0].numpy(), c[0, 0].numpy()))
+        replay.add_final(obs_of(e, n), episode_id=e)
+    batch = replay.sample(64, np.random.default_rng(1))
+    tensors = to_tensors(batch)
+    state = (tensors["state_h"][None], tensors["state_c"][None])
+    with torch.no_grad():
+        q, _ = net(tensors["obs"], tensors["position"], state)
+        fresh, _ = net(tensors["obs"], tensors["position"])
+    mid = 0
+    for b in range(64):
+        ep0, step0 = batch["obs"][b, 0, 0, 0, :2].astype(int)
+        mid += step0 > 0
+        for k in range(int(batch["valid"][b].sum())):
+            torch.testing.assert_close(q[b, k], acted[(ep0 - 1, step0 + k)])
+        if step0 > 0:
+            assert not torch.allclose(fresh[b, 0], q[b, 0])  # zeros would be another state
+        else:
+            assert not batch["state_h"][b].any()  # an episode starts from the zero state
+    assert mid > 0
+    loss = td_loss(net, net, tensors, 0.99)
+    assert torch.isfinite(loss) and loss != td_loss(net, net, to_tensors(
+        {k: v for k, v in batch.items() if not k.startswith("state_")}), 0.99)  # fmt: skip
+
+
 def test_td_loss_runs_on_a_replay_batch(net: QNetwork) -> None:
     replay = SequenceReplay(100, seq_len=4)
     fill(replay, [5, 7])
@@ -215,8 +256,12 @@ def rows(out: Path) -> list[dict[str, str]]:
         return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in csv.DictReader(f)]
 
 
-def test_resume_after_ctrl_c_continues_exactly(tmp_path: Path, monkeypatch) -> None:
-    config = tiny_config(checkpoint_every=3)  # so the stop writes a checkpoint off schedule
+@pytest.mark.parametrize("stored_state", [False, True])
+def test_resume_after_ctrl_c_continues_exactly(
+    tmp_path: Path, monkeypatch, stored_state: bool
+) -> None:
+    # checkpoint_every=3 so that the stop writes a checkpoint off schedule
+    config = tiny_config(checkpoint_every=3, stored_state=stored_state)
     straight = torch.load(train(config, tmp_path / "a", progress=False), weights_only=True)
 
     calls = {"n": 0}
