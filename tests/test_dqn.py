@@ -198,6 +198,18 @@ def test_stored_states_replay_what_the_acting_network_remembered(net: QNetwork) 
         {k: v for k, v in batch.items() if not k.startswith("state_")}), 0.99)  # fmt: skip
 
 
+def test_files_from_before_stored_states_still_load(tmp_path: Path) -> None:
+    replay = SequenceReplay(40, seq_len=4)
+    fill(replay, [6, 8])
+    old = {k: v for k, v in replay.state_dict().items() if not k.startswith("state_")}
+    old["meta"] = old["meta"][:4]  # the meta of a replay file written before stored states
+    again = SequenceReplay(40, seq_len=4)
+    again.load_state_dict(old)
+    np.testing.assert_array_equal(again.image, replay.image)
+    with pytest.raises(ValueError, match="LSTM state 0 does not fit"):
+        SequenceReplay(40, seq_len=4, state_size=8).load_state_dict(old)
+
+
 def test_td_loss_runs_on_a_replay_batch(net: QNetwork) -> None:
     replay = SequenceReplay(100, seq_len=4)
     fill(replay, [5, 7])
@@ -294,6 +306,17 @@ def test_resume_after_ctrl_c_continues_exactly(
         train(dataclasses.replace(config, lr=1e-3), tmp_path / "b", resume=True, progress=False)
     with pytest.raises(FileExistsError):
         train(config, tmp_path / "b", progress=False)
+
+
+def test_a_run_from_before_a_new_option_resumes(tmp_path: Path) -> None:
+    # A checkpoint written before a TrainConfig field existed resumes with its default.
+    config = tiny_config(episodes=2)
+    path = train(dataclasses.replace(config, episodes=1), tmp_path, progress=False)
+    state = torch.load(path, weights_only=True)
+    del state["config"]["stored_state"]
+    save_checkpoint(state, path)
+    resumed = torch.load(train(config, tmp_path, resume=True, progress=False), weights_only=True)
+    assert resumed["counters"]["episode"] == 2
 
 
 def episode_returns(env: OrbitEnv, policy, space, seeds: range) -> list[float]:
