@@ -195,7 +195,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--budget", "budget", "positive", 100, "time budget T per episode"),
     ("--w-p", "w_p", "float", 0.8, "learning-reward weight w_p"),
     ("--lr", "lr", "float", 1e-4, "Adam learning rate"),
-    ("--stored-state", "stored_state", "bool", False, "replay the acting LSTM state (R2D2)"),
+    ("--stored-state", "stored_state", "bool", True, "replay the acting LSTM state (R2D2)"),
     ("--batch", "batch", "positive", 16, "sequences per update"),
     ("--seq-len", "seq_len", "positive", 16, "steps per sequence (first half: burn-in)"),
     ("--replay-steps", "replay_steps", "positive", 30_000, "replay capacity (35 KB a step)"),
@@ -277,6 +277,7 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     from agent.checkpoint import TRAINING_KEYS, CheckpointError, load_checkpoint
     from agent.train import TrainConfig, train
+    from agent.training_support import ADDED_FIELDS
 
     given = {f: getattr(args, f) for _, f, *_ in TRAIN_OPTIONS if getattr(args, f) is not None}
     if args.no_rerun:
@@ -287,7 +288,7 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     stored: dict = {}
     if args.resume:
         try:
-            stored = load_checkpoint(ckpt, require=TRAINING_KEYS)["config"]
+            stored = {**ADDED_FIELDS, **load_checkpoint(ckpt, require=TRAINING_KEYS)["config"]}
         except CheckpointError as exc:
             parser.error(f"--resume: {exc}")
         known = {f.name for f in fields(TrainConfig)}

@@ -5,7 +5,9 @@ concatenated to the convolutional features (Figure 3), and the head is dueling (
 Learning is double Q (van Hasselt et al.) on sequences sampled from replay, with the loss only
 on the latter half of each sequence (Lample & Chaplot): the first half replays the agent's
 recent past through the LSTM so that its state is meaningful when the loss starts, because a
-sequence drawn from the middle of an episode begins from a zero state the agent never had.
+sequence drawn from the middle of an episode would begin from a zero state the agent never
+had. With stored states (R2D2) it begins from the state the acting network had there, possibly
+stale by a few thousand updates, which the burn-in then refreshes.
 
 Shapes: B sequences of T steps; images (B, T, 84, 84, 5) uint8 as the environment emits them,
 positions (B, T, 1) float in [0, 1), Q values (B, T, 4).

@@ -84,11 +84,12 @@ class TrainConfig:
     seq_len: int = 16
     """Steps per sequence; the first half only warms up the LSTM state (burn-in)."""
     lstm_hidden: int = 256
-    stored_state: bool = False
+    stored_state: bool = True
     """Replay keeps the acting LSTM state of every step and each sampled sequence starts from
     it (R2D2, Kapturowski et al. 2019) instead of zeros. From zeros, nothing further back than
-    a sequence's own 16 steps can inform a value: a policy that must count its stays or its
-    asks cannot be learned, though it acts on whole episodes from one state."""
+    a sequence's own 16 steps can inform a value (an ask answered "not visible", stays made),
+    though the agent acts on whole episodes from one state. Runs from before this field had
+    it off (``training_support.ADDED_FIELDS``)."""
     replay_steps: int = 30_000
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000

@@ -29,6 +29,9 @@ log = logging.getLogger(__name__)
 
 SCENE_SEEDS = (1_000_000, 9_000_000)
 """Training scene seeds: above ``curiosity evaluate``'s sessions 0-999, below pretraining's."""
+ADDED_FIELDS: dict[str, Any] = {"stored_state": False}
+"""TrainConfig fields added after runs were made, with the value those runs had: a stored
+configuration without one resumes with this value, not with today's default."""
 
 
 @contextlib.contextmanager
@@ -131,9 +134,8 @@ def load_training_state(
     Refuses (CheckpointError, naming the file) a config that differs in a field outside
     ``resumable``: the resumed run would not be the run that was stopped.
     """
-    # Fields added since the run started take their defaults, which is what that run used.
     current = _plain(asdict(config))
-    stored = {**_plain(asdict(type(config)())), **_plain(state["config"])}
+    stored = _plain({**ADDED_FIELDS, **state["config"]})
     changed = sorted(k for k in current if stored.get(k) != current[k] and k not in resumable)
     if changed:
         detail = ", ".join(f"{k}: {stored.get(k)!r} -> {current[k]!r}" for k in changed)
@@ -204,6 +206,7 @@ class Evaluator:
 
 
 __all__ = [
+    "ADDED_FIELDS",
     "SCENE_SEEDS",
     "Evaluator",
     "StopRequest",

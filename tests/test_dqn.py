@@ -308,15 +308,18 @@ def test_resume_after_ctrl_c_continues_exactly(
         train(config, tmp_path / "b", progress=False)
 
 
-def test_a_run_from_before_a_new_option_resumes(tmp_path: Path) -> None:
-    # A checkpoint written before a TrainConfig field existed resumes with its default.
-    config = tiny_config(episodes=2)
-    path = train(dataclasses.replace(config, episodes=1), tmp_path, progress=False)
+def test_a_run_from_before_stored_states_resumes_without_them(tmp_path: Path) -> None:
+    # A checkpoint written before TrainConfig.stored_state existed trained without stored
+    # states: `curiosity train --resume` goes on that way, not with today's default.
+    path = train(tiny_config(episodes=1, stored_state=False), tmp_path, progress=False)
     state = torch.load(path, weights_only=True)
     del state["config"]["stored_state"]
     save_checkpoint(state, path)
-    resumed = torch.load(train(config, tmp_path, resume=True, progress=False), weights_only=True)
-    assert resumed["counters"]["episode"] == 2
+    assert main(["train", "--out", str(tmp_path), "--resume", "--episodes", "2"]) == 0
+    resumed = torch.load(path, weights_only=True)
+    assert resumed["counters"]["episode"] == 2 and resumed["config"]["stored_state"] is False
+    with pytest.raises(CheckpointError, match="stored_state"):
+        train(tiny_config(episodes=2), tmp_path, resume=True, progress=False)
 
 
 def episode_returns(env: OrbitEnv, policy, space, seeds: range) -> list[float]:
