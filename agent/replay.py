@@ -33,8 +33,10 @@ _ARRAYS = (
     "image", "position", "action", "reward", "done", "transition", "episode", "step", "demo",
 )  # fmt: skip
 _OPTIONAL = ("demo",)
-_STATE = ("state_h", "state_c")
 """Arrays that replay files written before them lack (they load as zeros)."""
+_STATE = ("state_h", "state_c")
+"""The stored LSTM state arrays, saved always and loaded where the file's meta gives them a
+size (files from before stored states have none)."""
 
 
 class SequenceReplay:

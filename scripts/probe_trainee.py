@@ -18,6 +18,7 @@ import time
 
 import torch
 
+from agent.cli import split_names
 from agent.env import OrbitEnv
 from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
 from agent.policies import make_policy
@@ -38,7 +39,7 @@ def main() -> None:
     for weights in args.weights:
         detector = CenterNetDetector(CenterNetConfig(weights=weights))
         env = OrbitEnv(config.env_config(), detector=detector)
-        for strategy in args.strategies.split(","):
+        for strategy in split_names(args.strategies):
             start = time.perf_counter()
             episodes = [
                 run_episode(strategy, env, make_policy(strategy, env), item) for item in plan
