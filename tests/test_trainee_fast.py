@@ -8,7 +8,7 @@ from sitl.scene import render_orbit, render_space
 from sitl.world import SceneConfig
 from trainee.boxes import BoxError
 from trainee.detector import Detector
-from trainee.fast import CenterNetConfig, CenterNetDetector
+from trainee.fast import CenterNetConfig, CenterNetDetector, _Event, _Replay
 from trainee.metrics import average_precision
 from trainee.weights import WeightsError
 
@@ -61,17 +61,22 @@ def test_training_on_a_wrong_box_lowers_ap(detector, spaces) -> None:
     detector.prepare(space.views)
     train_orbit(detector, space, 30)
     trained = ap(detector, space)
-    # Label an obstacle as the subject on every view where one is visible.
-    wrong = [
-        (v, orbit.object_boxes[v, k])
+    # Label an obstacle as the subject on every view where one is visible, once per view, so
+    # that no true label is left in the per-view replay.
+    obstacles = [
+        [
+            orbit.object_boxes[v, k]
+            for k in range(1, len(orbit.scene.objects))
+            if not np.isnan(orbit.object_boxes[v, k, 0])
+            and orbit.object_boxes[v, k, 2] - orbit.object_boxes[v, k, 0] >= 6
+        ]
         for v in range(30)
-        for k in range(1, len(orbit.scene.objects))
-        if not np.isnan(orbit.object_boxes[v, k, 0])
-        and orbit.object_boxes[v, k, 2] - orbit.object_boxes[v, k, 0] >= 6
-    ][:30]
+    ]
+    wrong = [(v, boxes[0]) for v, boxes in enumerate(obstacles) if boxes]
     assert len(wrong) >= 20
-    for v, box in wrong:
-        detector.training_round(v, box)
+    for _ in range(2):
+        for v, box in wrong:
+            detector.training_round(v, box)
     assert ap(detector, space) < trained - 0.2
 
 
@@ -94,6 +99,70 @@ def test_same_seed_same_training(detector, spaces) -> None:
         detector.prepare(space.views)
         curve = []
         for v in (0, 5, 5, 9, 20):
+            detector.training_round(v, space.box(v))
+            curve.append(ap(detector, space))
+        curves.append(curve)
+    assert curves[0] == curves[1]
+
+
+def test_per_view_replay_keeps_the_labels_through_many_rounds_elsewhere(spaces) -> None:
+    """Five labelled views, then 40 "no subject" rounds on one obstructed view (a drone that
+    stays and asks there): a replay of the last 16 events holds only those negatives and the
+    subject fades everywhere; one event per view keeps replaying the five labels."""
+    final = {}
+    for keep, size in (("recent", 16), ("per_view", 30)):
+        det = CenterNetDetector(CenterNetConfig(replay_keep=keep, replay_size=size))
+        final[keep] = []
+        for seed, space in zip(SEEDS, spaces, strict=True):
+            det.reset(seed)
+            det.prepare(space.views)
+            for v in range(0, 30, 6):
+                det.training_round(v, space.box(v))
+            for _ in range(40):
+                det.training_round(3, None)
+            final[keep].append(ap(det, space))
+    assert min(final["per_view"]) > 0.8, final
+    assert np.mean(final["per_view"]) > np.mean(final["recent"]) + 0.3, final
+
+
+def test_replay_keeps_the_latest_event_of_each_recent_view() -> None:
+    def event(tag: float) -> _Event:
+        return _Event(torch.full((1, 1), tag), [np.zeros((0, 4))])
+
+    per_view, recent = _Replay(4, per_view=True), _Replay(4, per_view=False)
+    for i, view in enumerate((0, 0, 1, 0, 2)):
+        per_view.add(view, event(i))
+        recent.add(view, event(i))
+    # view 0's latest event (3) replaced its earlier two and moved behind view 1's
+    assert [float(e.inputs) for e in per_view.events()] == [2.0, 3.0, 4.0]
+    assert [float(e.inputs) for e in recent.events()] == [1.0, 2.0, 3.0, 4.0]
+    for view in (5, 6):
+        per_view.add(view, event(view))
+    assert [float(e.inputs) for e in per_view.events()] == [3.0, 4.0, 5.0, 6.0]  # size 4
+    image = np.zeros((8, 8, 3), dtype=np.uint8)
+    per_view.add(image, event(7))
+    per_view.add(image, event(8))  # frames of the flight path have no index: each is kept
+    assert [float(e.inputs) for e in per_view.events()] == [5.0, 6.0, 7.0, 8.0]
+    copied = per_view.copy()
+    per_view.add(9, event(9))
+    assert len(copied.events()) == 4 and float(copied.events()[-1].inputs) == 8.0
+    empty = _Replay(0, per_view=True)
+    empty.add(1, event(1))
+    assert len(empty) == 0
+
+
+def test_restore_undoes_rounds_replay_included(detector, spaces) -> None:
+    space = spaces[1]
+    detector.reset(5)
+    detector.prepare(space.views)
+    for v in (0, 4, 8):
+        detector.training_round(v, space.box(v))
+    state = detector.snapshot()
+    curves = []
+    for _ in range(2):
+        detector.restore(state)
+        curve = []
+        for v in (12, 12, 16):
             detector.training_round(v, space.box(v))
             curve.append(ap(detector, space))
         curves.append(curve)
@@ -170,3 +239,18 @@ def test_bad_weights_files_are_named(tmp_path) -> None:
     torch.save({"something": torch.zeros(3)}, other)
     with pytest.raises(WeightsError, match="not a Curiosity CenterNet checkpoint"):
         CenterNetDetector(CenterNetConfig(weights=str(other)))
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "named"),
+    [
+        ("mode", "turbo", "mode"),
+        ("replay_keep", "oldest", "replay_keep"),
+        ("replay_size", -1, "replay_size"),
+        ("lr", 0.0, "lr"),
+        ("copies", 0, "copies"),
+    ],
+)
+def test_bad_configs_are_refused_by_name(field, value, named) -> None:
+    with pytest.raises(ValueError, match=named):
+        CenterNetConfig(**{field: value})

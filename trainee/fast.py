@@ -11,17 +11,19 @@ round and no cache: the reference that the speed-up is measured against, and the
 backbone itself should adapt.
 
 Replay: each round also revisits one copy of each of up to ``replay_per_round`` earlier events
-(view and label) drawn from the last ``replay_size``. Online rounds on one view at a time
-otherwise pull the head towards whatever it saw last: a single "no subject" round on an
-obstructed view would erase the subject everywhere. ClickBAIT trains only on the current view;
-replay is our addition, and ``replay_per_round = 0`` restores the original behaviour.
+(view and label). Online rounds on one view at a time otherwise pull the head towards whatever
+it saw last: a single "no subject" round on an obstructed view would erase the subject
+everywhere. The replay keeps the latest event of each of the last ``replay_size`` views, not
+the last events: an agent that stays a dozen rounds on one view would otherwise push every
+earlier label out of it. ClickBAIT trains only on the current view; replay is our addition,
+and ``replay_per_round = 0`` restores the original behaviour.
 """
 
 from __future__ import annotations
 
 import copy
 import logging
-from collections import deque
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,9 +76,13 @@ class CenterNetConfig:
     """Gradient steps per training round."""
     lr: float = 2e-3
     """Adam learning rate of online training."""
-    replay_size: int = 16
+    replay_size: int = 30
     """Earlier events remembered for replay."""
-    replay_per_round: int = 2
+    replay_keep: str = "per_view"
+    """Which earlier events the replay keeps: "recent" (the last ``replay_size`` events) or
+    "per_view" (the latest event of each of the last ``replay_size`` views named by index, so
+    that many rounds on one view do not push every other view out of memory)."""
+    replay_per_round: int = 4
     """Earlier events revisited in each round (0: train on the current view only)."""
     top_k: int = 10
     """Most detections kept per image."""
@@ -92,6 +98,10 @@ class CenterNetConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.replay_size < 0 or self.replay_per_round < 0:
             raise ValueError("replay_size and replay_per_round must be >= 0")
+        if self.replay_keep not in ("recent", "per_view"):
+            raise ValueError(
+                f"replay_keep must be 'recent' or 'per_view', got {self.replay_keep!r}"
+            )
 
 
 @dataclass
@@ -102,6 +112,39 @@ class _Event:
     """Cached features (copies, h, w, C) in cached mode, images (copies, 3, H, W) in full mode."""
     boxes: list[np.ndarray]
     """Per copy a (0 or 1, 4) array: the label as it lands on that copy."""
+
+
+class _Replay:
+    """Earlier events for replay, oldest first: the last ``size`` events, or with ``per_view``
+    the latest event of each of the last ``size`` views named by index (an image event, which
+    has no index, is always kept as its own entry)."""
+
+    def __init__(self, size: int, per_view: bool) -> None:
+        self.size, self.per_view = size, per_view
+        self._events: OrderedDict[tuple[str, int], _Event] = OrderedDict()
+        self._count = 0
+
+    def add(self, view: View, event: _Event) -> None:
+        if self.size == 0:
+            return
+        indexed = self.per_view and isinstance(view, int | np.integer)
+        key = ("view", int(view)) if indexed else ("event", self._count)
+        self._count += 1
+        self._events.pop(key, None)
+        self._events[key] = event
+        while len(self._events) > self.size:
+            self._events.popitem(last=False)
+
+    def events(self) -> list[_Event]:
+        return list(self._events.values())
+
+    def copy(self) -> _Replay:
+        other = _Replay(self.size, self.per_view)
+        other._events, other._count = OrderedDict(self._events), self._count
+        return other
+
+    def __len__(self) -> int:
+        return len(self._events)
 
 
 class CenterNetDetector:
@@ -140,7 +183,7 @@ class CenterNetDetector:
         # fused: one kernel updates every tensor; on these tiny heads Adam's per-tensor Python
         # overhead was otherwise a sixth of a training round.
         self._optimizer = torch.optim.Adam(self.parameters(), lr=self.config.lr, fused=True)
-        self._replay: deque[_Event] = deque(maxlen=max(self.config.replay_size, 1))
+        self._replay = _Replay(self.config.replay_size, self.config.replay_keep == "per_view")
         self._seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
         self._rng = np.random.default_rng(self._seed)
 
@@ -149,7 +192,7 @@ class CenterNetDetector:
         state = {
             "head": copy.deepcopy(self.head.state_dict()),
             "optimizer": copy.deepcopy(self._optimizer.state_dict()),
-            "replay": list(self._replay),
+            "replay": self._replay.copy(),
             "rng": copy.deepcopy(self._rng.bit_generator.state),
         }
         if not self.cached:
@@ -161,8 +204,11 @@ class CenterNetDetector:
         self.head.load_state_dict(state["head"])
         if "backbone" in state:
             self.backbone.load_state_dict(state["backbone"])
-        self._optimizer.load_state_dict(state["optimizer"])
-        self._replay = deque(state["replay"], maxlen=self._replay.maxlen)
+        # A copy: load_state_dict keeps the very moment tensors it is given (same dtype and
+        # device), which the next Adam step would update in place, corrupting ``state`` for
+        # the next restore.
+        self._optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        self._replay = state["replay"].copy()
         self._rng.bit_generator.state = state["rng"]
 
     def prepare(self, views: np.ndarray) -> None:
@@ -222,13 +268,13 @@ class CenterNetDetector:
         events = [event]
         if self.config.replay_per_round and self._replay:
             # One copy of each replayed event: enough to remember it, at a fraction of the cost.
-            n = min(len(self._replay), self.config.replay_per_round)
-            for i in self._rng.choice(len(self._replay), n, replace=False):
-                past = self._replay[int(i)]
+            remembered = self._replay.events()
+            n = min(len(remembered), self.config.replay_per_round)
+            for i in self._rng.choice(len(remembered), n, replace=False):
+                past = remembered[int(i)]
                 c = int(self._rng.integers(len(past.boxes)))
                 events.append(_Event(past.inputs[c : c + 1], past.boxes[c : c + 1]))
-        if self.config.replay_size:
-            self._replay.append(event)
+        self._replay.add(view, event)
         inputs = torch.cat([e.inputs for e in events])
         heat_t, reg_t, mask_t = make_targets(
             [b for e in events for b in e.boxes],
