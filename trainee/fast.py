@@ -77,7 +77,7 @@ class CenterNetConfig:
     lr: float = 2e-3
     """Adam learning rate of online training."""
     replay_size: int = 30
-    """Earlier events remembered for replay."""
+    """Earlier views (``per_view``) or events (``recent``) remembered for replay."""
     replay_keep: str = "per_view"
     """Which earlier events the replay keeps: "recent" (the last ``replay_size`` events) or
     "per_view" (the latest event of each of the last ``replay_size`` views named by index, so
