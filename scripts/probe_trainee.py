@@ -34,7 +34,14 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
         name, sep, value = item.partition("=")
         if not sep or not hasattr(defaults, name):
             raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with a CenterNetConfig field")
-        out[name] = type(getattr(defaults, name))(value)
+        kind = type(getattr(defaults, name))
+        what = f"--set {item!r}: {name} is of type {kind.__name__}"
+        if kind not in (int, float, str):
+            raise SystemExit(f"{what}, not settable here")
+        try:
+            out[name] = kind(value)
+        except ValueError:
+            raise SystemExit(f"{what}, and {value!r} is not one") from None
     return out
 
 
