@@ -19,13 +19,18 @@ from agent.dqn import LSTMState, QNetwork, allowed_actions
 Observation = dict[str, np.ndarray]
 
 
-def observation_tensors(observations: list[Observation]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Environment observations -> (image (N, 1, 84, 84, 5) uint8, position (N, 1, 1))."""
+def observation_tensors(
+    observations: list[Observation],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Environment observations -> (image (N, 1, 84, 84, 5) uint8, position (N, 1, 1), time
+    (N, 1, 1))."""
     image = torch.from_numpy(np.stack([o["image"] for o in observations]))[:, None]
-    position = torch.from_numpy(
-        np.stack([np.asarray(o["position"], dtype=np.float32).reshape(1) for o in observations])
-    )[:, None]
-    return image, position
+
+    def scalar(key: str) -> torch.Tensor:
+        values = [np.asarray(o[key], dtype=np.float32).reshape(1) for o in observations]
+        return torch.from_numpy(np.stack(values))[:, None]
+
+    return image, scalar("position"), scalar("time")
 
 
 class AgentPolicy:
@@ -53,9 +58,9 @@ class AgentPolicy:
 
     def q_values(self, observation: Observation) -> np.ndarray:
         """Q values of the four actions here, advancing the LSTM state by one step."""
-        image, position = observation_tensors([observation])
+        image, position, time = observation_tensors([observation])
         with torch.no_grad():
-            q, self._state = self.network(image, position, self._state)
+            q, self._state = self.network(image, position, self._state, time)
         return q[0, 0].numpy()
 
     def act(self, observation: Observation, info: dict[str, Any]) -> int:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agent.dqn import QNetwork
+from agent.dqn import CONV_FEATURES, QNetwork
 
 FORMAT = "curiosity-dqn/1"
 POLICY_KEYS = ("format", "lstm_hidden", "network")
@@ -69,7 +69,10 @@ def load_checkpoint(path: Path, require: tuple[str, ...] = POLICY_KEYS) -> dict[
 def network_from_checkpoint(state: dict[str, Any], path: Path, key: str = "network") -> QNetwork:
     """The Q-network stored under ``key``, in evaluation mode; CheckpointError if it does not
     fit the architecture."""
-    net = QNetwork(lstm_hidden=state["lstm_hidden"])
+    weights = state[key].get("lstm.weight_ih_l0")
+    # The LSTM's input width tells the inputs: the conv features, the position, maybe the time.
+    time_input = weights is not None and weights.shape[-1] == CONV_FEATURES + 2
+    net = QNetwork(lstm_hidden=state["lstm_hidden"], time_input=time_input)
     try:
         net.load_state_dict(state[key])
     except RuntimeError as exc:

@@ -196,6 +196,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--w-p", "w_p", "float", 0.8, "learning-reward weight w_p"),
     ("--lr", "lr", "float", 1e-4, "Adam learning rate"),
     ("--stored-state", "stored_state", "bool", True, "replay the acting LSTM state (R2D2)"),
+    ("--time-input", "time_input", "bool", False, "the network reads the budget share spent"),
     ("--batch", "batch", "positive", 16, "sequences per update"),
     ("--seq-len", "seq_len", "positive", 16, "steps per sequence (first half: burn-in)"),
     ("--replay-steps", "replay_steps", "positive", 30_000, "replay capacity (35 KB a step)"),

@@ -11,6 +11,13 @@ stale by a few thousand updates, which the burn-in then refreshes.
 
 Shapes: B sequences of T steps; images (B, T, 84, 84, 5) uint8 as the environment emits them,
 positions (B, T, 1) float in [0, 1), Q values (B, T, 4).
+
+**Time input** (not in the paper; ``time_input=True``): the share of the time budget already
+spent, (B, T, 1) in [0, 1], is concatenated beside the position. An episode ends at the budget,
+so the value of moving on to label another view depends on how much time is left to train on
+it: without the time, the state is not Markov for a finite-horizon task (Pardo et al., "Time
+Limits in Reinforcement Learning", 2018), and the LSTM would have to count up to 100 steps
+from sequences of 16.
 """
 
 from __future__ import annotations
@@ -31,9 +38,10 @@ LSTMState = tuple[torch.Tensor, torch.Tensor]
 class QNetwork(nn.Module):
     """Conv features + position -> LSTM -> dueling Q values (see the module docstring)."""
 
-    def __init__(self, lstm_hidden: int = 256) -> None:
+    def __init__(self, lstm_hidden: int = 256, time_input: bool = False) -> None:
         super().__init__()
         self.lstm_hidden = lstm_hidden
+        self.time_input = time_input
         # 84 -> 20 -> 9 -> 7 -> 1: the 7x7 last kernel sees the whole 7x7 map (paper, Fig. 3).
         self.conv = nn.Sequential(
             nn.Conv2d(IMAGE_SHAPE[2], 32, kernel_size=8, stride=4),
@@ -45,7 +53,7 @@ class QNetwork(nn.Module):
             nn.Conv2d(64, CONV_FEATURES, kernel_size=7, stride=1),
             nn.ReLU(),
         )
-        self.lstm = nn.LSTM(CONV_FEATURES + 1, lstm_hidden, batch_first=True)
+        self.lstm = nn.LSTM(CONV_FEATURES + 1 + int(time_input), lstm_hidden, batch_first=True)
         self.value = nn.Linear(lstm_hidden, 1)
         self.advantage = nn.Linear(lstm_hidden, N_ACTIONS)
 
@@ -56,17 +64,27 @@ class QNetwork(nn.Module):
         return self.conv(x)
 
     def forward(
-        self, image: torch.Tensor, position: torch.Tensor, state: LSTMState | None = None
+        self,
+        image: torch.Tensor,
+        position: torch.Tensor,
+        state: LSTMState | None = None,
+        time: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, LSTMState]:
         """Q values of every step and the LSTM state after the last one.
 
         ``image`` (B, T, 84, 84, 5) uint8, ``position`` (B, T, 1) float, ``state`` (h, c) each
-        (1, B, lstm_hidden) or None for zeros (an episode's start). Returns q (B, T, 4) and the
-        new state, which a caller acting step by step passes back in.
+        (1, B, lstm_hidden) or None for zeros (an episode's start), ``time`` (B, T, 1) the
+        budget share spent (read only by a network with ``time_input``, which requires it).
+        Returns q (B, T, 4) and the new state, which a caller acting step by step passes back.
         """
         b, t = image.shape[:2]
         feats = self.features(image.reshape(b * t, *image.shape[2:])).reshape(b, t, CONV_FEATURES)
-        x = torch.cat([feats, position.reshape(b, t, 1).to(feats.dtype)], dim=2)
+        scalars = [position.reshape(b, t, 1).to(feats.dtype)]
+        if self.time_input:
+            if time is None:
+                raise ValueError("this network reads the time input: pass time=")
+            scalars.append(time.reshape(b, t, 1).to(feats.dtype))
+        x = torch.cat([feats, *scalars], dim=2)
         out, new_state = self.lstm(x, state)
         value, advantage = self.value(out), self.advantage(out)
         # Removing the mean advantage makes V and A identifiable (Wang et al., Eq. 9).
@@ -199,9 +217,10 @@ def td_loss(
     state = None
     if "state_h" in batch:
         state = (batch["state_h"].unsqueeze(0), batch["state_c"].unsqueeze(0))
-    q_all, _ = online(obs, pos, state)
+    time = batch.get("time")
+    q_all, _ = online(obs, pos, state, time)
     with torch.no_grad():
-        q_target_all, _ = target(obs, pos, state)
+        q_target_all, _ = target(obs, pos, state, time)
     targets = double_q_targets(
         q_all[:, 1:].detach(),
         q_target_all[:, 1:],

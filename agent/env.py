@@ -14,6 +14,9 @@ with ``R_gt = -1`` on a request, where ``P_i`` is the trainee's AP over the whol
 space. A stay with nothing tracked costs no time: it does not count towards the budget ``T``, and
 ``max_steps`` caps the total so that no episode runs forever.
 
+The observation is the 84x84x5 state, the position (azimuth / 360) and the share of the budget
+spent (``time / T``), which the paper's network does not read but a time-aware one does.
+
 The exploration space comes from the simulator by scene seed, or from ``options["space"]`` (a
 recorded real orbit). AP is only recomputed after a training round: nothing else changes it.
 """
@@ -130,6 +133,7 @@ class OrbitEnv(gym.Env):
             {
                 "image": spaces.Box(0, 255, (AGENT_SIZE, AGENT_SIZE, 5), dtype=np.uint8),
                 "position": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
+                "time": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
             }
         )
         self._n = n
@@ -225,7 +229,12 @@ class OrbitEnv(gym.Env):
         current = self.detections[self.view].above(self.config.detection_threshold)
         image = draw_state(self.space.agent_views[self.view], self.tracked, current, self._scale)
         position = self.config.orbit.azimuth_deg(self.view) / 360.0
-        return {"image": image, "position": np.array([position], dtype=np.float32)}
+        spent = min(1.0, self.time / self.config.budget)
+        return {
+            "image": image,
+            "position": np.array([position], dtype=np.float32),
+            "time": np.array([spent], dtype=np.float32),
+        }
 
     def _info(self, trained: bool, requested: bool) -> dict[str, Any]:
         return {

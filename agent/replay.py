@@ -30,9 +30,10 @@ import numpy as np
 
 IMAGE_SHAPE = (84, 84, 5)
 _ARRAYS = (
-    "image", "position", "action", "reward", "done", "transition", "episode", "step", "demo",
+    "image", "position", "time", "action", "reward", "done", "transition", "episode", "step",
+    "demo",
 )  # fmt: skip
-_OPTIONAL = ("demo",)
+_OPTIONAL = ("demo", "time")
 """Arrays that replay files written before them lack (they load as zeros)."""
 _STATE = ("state_h", "state_c")
 """The stored LSTM state arrays, saved always and loaded where the file's meta gives them a
@@ -59,6 +60,8 @@ class SequenceReplay:
         self.state_size = state_size
         self.image = np.zeros((capacity_steps, *self.obs_shape), dtype=np.uint8)
         self.position = np.zeros(capacity_steps, dtype=np.float32)
+        self.time = np.zeros(capacity_steps, dtype=np.float32)
+        """The budget share spent at each observation (the network reads it with time_input)."""
         self.action = np.zeros(capacity_steps, dtype=np.int8)
         self.reward = np.zeros(capacity_steps, dtype=np.float32)
         self.done = np.zeros(capacity_steps, dtype=bool)
@@ -93,6 +96,7 @@ class SequenceReplay:
             raise ValueError(f"episode {episode_id} already ended")
         self.image[i] = obs["image"]
         self.position[i] = float(np.asarray(obs["position"]).reshape(-1)[0])
+        self.time[i] = float(np.asarray(obs["time"]).reshape(-1)[0])
         self.episode[i] = episode_id
         self.step[i] = self.step[prev] + 1 if same else 0
         self.pos = (i + 1) % self.capacity
@@ -141,7 +145,8 @@ class SequenceReplay:
         a uniformly drawn transition, moved back to its episode's start where the episode began
         less than ``seq_len // 2`` steps before: such a run starts from the true zero LSTM state
         (``exact_start``) and is trained on every step, so early steps are trained as often as
-        later ones. Returns ``obs`` (B, L+1, 84, 84, 5) uint8, ``position`` (B, L+1, 1) float32,
+        later ones. Returns ``obs`` (B, L+1, 84, 84, 5) uint8, ``position`` and ``time`` (B, L+1, 1)
+        float32,
         ``action`` (B, L) int64, ``reward``, ``done``, ``valid`` and ``demo`` (B, L) float32,
         ``exact_start`` (B,) bool and ``start`` (B,) slot indices; where the buffer keeps LSTM
         states, also ``state_h`` and ``state_c`` (B, state_size) at each run's first step.
@@ -174,11 +179,13 @@ class SequenceReplay:
         image = self.image[idx]
         image[~same] = 0
         position = np.where(same, self.position[idx], 0.0).astype(np.float32)
+        time = np.where(same, self.time[idx], 0.0).astype(np.float32)
         states = {name: getattr(self, name)[start] for name in _STATE} if self.state_size else {}
         return {
             **states,
             "obs": image,
             "position": position[..., None],
+            "time": time[..., None],
             "action": np.where(valid, self.action[idx[:, :-1]], 0).astype(np.int64),
             "reward": np.where(valid, self.reward[idx[:, :-1]], 0.0).astype(np.float32),
             "done": np.where(valid, self.done[idx[:, :-1]], False).astype(np.float32),

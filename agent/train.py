@@ -90,6 +90,10 @@ class TrainConfig:
     a sequence's own 16 steps can inform a value (an ask answered "not visible", stays made),
     though the agent acts on whole episodes from one state. Runs from before this field had
     it off (``training_support.ADDED_FIELDS``)."""
+    time_input: bool = False
+    """The network also reads the share of the time budget spent (``agent.dqn``; not in the
+    paper): with it the state is Markov for the finite budget, so "label a second view once
+    the first has had enough rounds" needs no counting in the LSTM. Off: the paper's inputs."""
     replay_steps: int = 30_000
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000
@@ -277,7 +281,7 @@ def train(
         # -- setup ---------------------------------------------------------------------------
         torch.manual_seed(config.seed)
         rng = np.random.default_rng(config.seed)
-        q_net = QNetwork(config.lstm_hidden)
+        q_net = QNetwork(config.lstm_hidden, time_input=config.time_input)
         target = copy.deepcopy(q_net)
         optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr)
         state_size = config.lstm_hidden if config.stored_state else 0
@@ -307,6 +311,11 @@ def train(
                 raise CheckpointError(
                     f"{init}: its network has lstm_hidden {start.lstm_hidden}, "
                     f"this run {config.lstm_hidden}"
+                )
+            if start.time_input != config.time_input:
+                raise CheckpointError(
+                    f"{init}: its network has time_input {start.time_input}, "
+                    f"this run {config.time_input}"
                 )
             q_net.load_state_dict(start.state_dict())
             target.load_state_dict(q_net.state_dict())
@@ -378,10 +387,10 @@ def train(
                 while any(r is None for r in results):
                     if stop.requested:
                         raise KeyboardInterrupt
-                    images, positions = observation_tensors(obs)
+                    images, positions, times = observation_tensors(obs)
                     before = stored_states(lstm_state, len(ids), state_size)
                     with torch.no_grad():
-                        q, lstm_state = q_net(images, positions, lstm_state)
+                        q, lstm_state = q_net(images, positions, lstm_state, times)
                     allowed = allowed_actions(images[:, 0])
                     greedy = masked(q[:, 0], allowed).argmax(dim=1).tolist()
                     for j, e in enumerate(ids):

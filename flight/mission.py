@@ -148,11 +148,18 @@ class Mission:
         self.ap = float(average_precision(dets, self.space.boxes))
         self.ap_history.append(self.ap)
 
-    def _state(self, image: np.ndarray, dets: Detections) -> dict[str, np.ndarray]:
+    def _state(self, image: np.ndarray, dets: Detections, step: int) -> dict[str, np.ndarray]:
+        """The agent's observation, as the environment builds it; the mission's steps are its
+        time budget."""
         view84 = cv2.resize(image, (AGENT_SIZE, AGENT_SIZE), interpolation=cv2.INTER_AREA)
         state = draw_state(view84, self.tracked, dets, AGENT_SIZE / image.shape[1])
         position = self.config.orbit.azimuth_deg(self.view) / 360.0
-        return {"image": state, "position": np.array([position], dtype=np.float32)}
+        spent = min(1.0, step / self.config.steps)
+        return {
+            "image": state,
+            "position": np.array([position], dtype=np.float32),
+            "time": np.array([spent], dtype=np.float32),
+        }
 
     def _info(self, step: int, trained: bool) -> dict[str, Any]:
         return {
@@ -230,7 +237,9 @@ class Mission:
             with t.phase("status"):
                 await channel.publish_status(frame.image, step, az, shown, ap=self.ap, **done)
         with t.phase("decision"):
-            action = int(self.policy.act(self._state(frame.image, shown), self._info(step, False)))
+            action = int(
+                self.policy.act(self._state(frame.image, shown, step), self._info(step, False))
+            )
         self.actions.append(ACTION_NAMES[action])
         trained_before = self.training_rounds
         if action == REQUEST:

@@ -107,7 +107,11 @@ def obs_of(episode: int, step: int) -> dict[str, np.ndarray]:
     """An observation that says which episode and step it is."""
     image = np.zeros((84, 84, 5), dtype=np.uint8)
     image[0, 0, :2] = (episode + 1, step)
-    return {"image": image, "position": np.array([step / 100], dtype=np.float32)}
+    return {
+        "image": image,
+        "position": np.array([step / 100], dtype=np.float32),
+        "time": np.array([step / 200], dtype=np.float32),
+    }
 
 
 def fill(replay: SequenceReplay, lengths: list[int], first_id: int = 0) -> None:
@@ -216,6 +220,45 @@ def test_td_loss_runs_on_a_replay_batch(net: QNetwork) -> None:
     batch = to_tensors(replay.sample(3, np.random.default_rng(0)))
     loss = td_loss(net, net, batch, 0.99)
     assert loss.ndim == 0 and torch.isfinite(loss)
+
+
+def test_a_time_aware_network_reads_the_time_and_learns_from_the_replayed_time(
+    tmp_path: Path, net: QNetwork
+) -> None:
+    image, position = images(2, 3)
+    early, late = torch.zeros(2, 3, 1), torch.ones(2, 3, 1)
+    torch.manual_seed(1)
+    timed = QNetwork(lstm_hidden=32, time_input=True).eval()
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="time="):
+            timed(image, position)
+        assert not torch.allclose(timed(image, position, None, early)[0],
+                                  timed(image, position, None, late)[0])  # fmt: skip
+        # The paper's network has no such input: the time changes nothing.
+        torch.testing.assert_close(net(image, position, None, early)[0],
+                                   net(image, position, None, late)[0])  # fmt: skip
+    replay = SequenceReplay(100, seq_len=4)
+    fill(replay, [5, 7])
+    batch = replay.sample(8, np.random.default_rng(0))
+    steps = batch["obs"][..., 0, 0, 1].astype(np.float32)  # obs_of writes each step's index
+    np.testing.assert_allclose(batch["time"][..., 0], np.where(steps > 0, steps / 200, 0.0))
+    tensors = to_tensors(batch)
+    loss = td_loss(timed, timed, tensors, 0.99)
+    assert torch.isfinite(loss)
+    loss.backward()
+    assert timed.lstm.weight_ih_l0.grad[:, -1].abs().sum() > 0  # the time column is trained
+
+    # A checkpoint says by its LSTM's width which inputs the network reads.
+    save_checkpoint({"format": "curiosity-dqn/1", "lstm_hidden": 32,
+                     "network": timed.state_dict()}, tmp_path / "t.pt")  # fmt: skip
+    policy = AgentPolicy.from_checkpoint(tmp_path / "t.pt")
+    assert policy.network.time_input
+    o = obs_of(0, 3)
+    with torch.no_grad():
+        direct, _ = timed(torch.from_numpy(o["image"])[None, None],
+                          torch.from_numpy(o["position"])[None, None], None,
+                          torch.from_numpy(o["time"])[None, None])  # fmt: skip
+    np.testing.assert_allclose(policy.q_values(o), direct[0, 0].numpy(), rtol=1e-6)
 
 
 # -- checkpoints and the policy ----------------------------------------------------------------

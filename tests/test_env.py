@@ -99,15 +99,18 @@ def test_moves_without_a_track_cost_time_but_train_nothing(env: OrbitEnv) -> Non
 
 
 def test_budget_ends_the_episode_and_max_steps_truncates_it(env: OrbitEnv) -> None:
-    env.reset(seed=5, options={"scene_seed": 79})
+    obs, _ = env.reset(seed=5, options={"scene_seed": 79})
+    assert obs["time"][0] == 0.0
     for t in range(12):
-        *_, term, trunc, info = env.step(RIGHT)
+        obs, _, term, trunc, info = env.step(RIGHT)
         assert term == (t == 11) and not trunc
+        assert obs["time"][0] == pytest.approx((t + 1) / 12)  # the budget share spent
     assert len(env.P) == 13 and len(env.u) == 12
     env.reset(seed=5, options={"scene_seed": 79})
     for _s in range(30):
-        *_, term, trunc, info = env.step(STAY)
+        obs, _, term, trunc, info = env.step(STAY)
     assert trunc and not term and info["steps"] == 30
+    assert obs["time"][0] == 0.0  # stays with nothing tracked cost no time
 
 
 def test_reward_formula_by_hand() -> None:

@@ -24,7 +24,11 @@ def state(is_tracked: bool) -> dict[str, np.ndarray]:
     image = np.zeros((84, 84, 5), dtype=np.uint8)
     if is_tracked:
         image[30:50, 30:50, 3] = 255
-    return {"image": image, "position": np.zeros(1, dtype=np.float32)}
+    return {
+        "image": image,
+        "position": np.zeros(1, dtype=np.float32),
+        "time": np.zeros(1, dtype=np.float32),
+    }
 
 
 def test_ask_stay_rule_asks_trains_sweeps_and_stops_asking() -> None:
@@ -124,6 +128,8 @@ def test_a_warm_start_that_does_not_fit_is_refused_naming_the_file(tmp_path: Pat
     first = train(tiny(episodes=1, n_envs=1), tmp_path / "a", progress=False)
     with pytest.raises(CheckpointError, match=r"checkpoint\.pt: its network has lstm_hidden 16"):
         train(tiny(init_from=str(first), lstm_hidden=32), tmp_path / "b", progress=False)
+    with pytest.raises(CheckpointError, match=r"checkpoint\.pt: its network has time_input"):
+        train(tiny(init_from=str(first), time_input=True), tmp_path / "d", progress=False)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         train(tiny(init_from=str(tmp_path / "none.pt")), tmp_path / "c", progress=False)
 
