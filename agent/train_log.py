@@ -5,7 +5,7 @@ Every Rerun call of training is in this module. Each episode's scalars are logge
 run cannot append to an .rrd file, so it writes ``train.resumed-<episode>.rrd`` with the
 recording id of the first run: opened together in the viewer they show as one recording.
 The CSV files are rewritten on resume without the rows after the checkpoint, which the resumed
-run logs again.
+run logs again; the evaluation at the checkpoint's own episode count is kept.
 """
 
 from __future__ import annotations
@@ -85,7 +85,11 @@ class TrainLog:
         self._files, self._writers = {}, {}
         for kind, path in self.paths.items():
             if resume_from is not None:
-                _keep_rows_before(path, fields[kind], resume_from)
+                # A training row's episode is its index (the checkpoint holds 0..N-1), an
+                # evaluation's the count of episodes done (the checkpoint at N follows the
+                # evaluation at N, which a resumed run does not redo).
+                last = resume_from + 1 if kind == "eval" else resume_from
+                _keep_rows_before(path, fields[kind], last)
             fresh = resume_from is None or not path.exists()
             self._files[kind] = open(path, "w" if fresh else "a", newline="")  # noqa: SIM115
             self._writers[kind] = csv.DictWriter(

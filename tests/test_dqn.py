@@ -306,8 +306,8 @@ def test_malformed_checkpoints_are_rejected_naming_the_file(tmp_path: Path) -> N
 
 
 # -- training ----------------------------------------------------------------------------------
-def rows(out: Path) -> list[dict[str, str]]:
-    with open(out / "train.csv", newline="") as f:
+def rows(out: Path, log: str = "train") -> list[dict[str, str]]:
+    with open(out / f"{log}.csv", newline="") as f:
         return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in csv.DictReader(f)]
 
 
@@ -315,8 +315,11 @@ def rows(out: Path) -> list[dict[str, str]]:
 def test_resume_after_ctrl_c_continues_exactly(
     tmp_path: Path, monkeypatch, stored_state: bool
 ) -> None:
-    # checkpoint_every=3 so that the stop writes a checkpoint off schedule
-    config = tiny_config(checkpoint_every=3, stored_state=stored_state)
+    # checkpoint_every=3 so that the stop writes a checkpoint off schedule; it comes right
+    # after the evaluation at episode 2, which the resumed log must keep
+    config = tiny_config(
+        checkpoint_every=3, stored_state=stored_state, eval_every=2, eval_episodes=1
+    )
     straight = torch.load(train(config, tmp_path / "a", progress=False), weights_only=True)
 
     calls = {"n": 0}
@@ -344,6 +347,8 @@ def test_resume_after_ctrl_c_continues_exactly(
                     resumed["optimizer"]["state"].values(), strict=True):  # fmt: skip
         assert all(torch.equal(a[k], b[k]) for k in a)
     assert rows(tmp_path / "a") == rows(tmp_path / "b")
+    assert rows(tmp_path / "a", "eval") == rows(tmp_path / "b", "eval")
+    assert [r["episode"] for r in rows(tmp_path / "b", "eval")] == ["2", "4"]
     assert (tmp_path / "b" / "train.rrd").stat().st_size > 0
     with pytest.raises(CheckpointError, match="different configuration"):
         train(dataclasses.replace(config, lr=1e-3), tmp_path / "b", resume=True, progress=False)
