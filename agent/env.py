@@ -112,6 +112,19 @@ def draw_state(
     return state
 
 
+def observation(
+    state: np.ndarray, orbit: OrbitConfig, view: int, time: int, budget: int
+) -> dict[str, np.ndarray]:
+    """The agent's observation: the state image, the position (azimuth / 360) and the budget
+    share spent. The environment and the flight mission both build it here, so the policy sees
+    the same inputs in simulation and in flight."""
+    return {
+        "image": state,
+        "position": np.array([orbit.azimuth_deg(view) / 360.0], dtype=np.float32),
+        "time": np.array([min(1.0, time / budget)], dtype=np.float32),
+    }
+
+
 class OrbitEnv(gym.Env):
     """Algorithm 1 over one exploration space per episode (see the module docstring)."""
 
@@ -228,13 +241,7 @@ class OrbitEnv(gym.Env):
         assert self.space is not None
         current = self.detections[self.view].above(self.config.detection_threshold)
         image = draw_state(self.space.agent_views[self.view], self.tracked, current, self._scale)
-        position = self.config.orbit.azimuth_deg(self.view) / 360.0
-        spent = min(1.0, self.time / self.config.budget)
-        return {
-            "image": image,
-            "position": np.array([position], dtype=np.float32),
-            "time": np.array([spent], dtype=np.float32),
-        }
+        return observation(image, self.config.orbit, self.view, self.time, self.config.budget)
 
     def _info(self, trained: bool, requested: bool) -> dict[str, Any]:
         return {

@@ -307,16 +307,12 @@ def train(
         elif config.init_from is not None:
             init = Path(config.init_from)
             start = network_from_checkpoint(load_checkpoint(init), init)
-            if start.lstm_hidden != config.lstm_hidden:
-                raise CheckpointError(
-                    f"{init}: its network has lstm_hidden {start.lstm_hidden}, "
-                    f"this run {config.lstm_hidden}"
-                )
-            if start.time_input != config.time_input:
-                raise CheckpointError(
-                    f"{init}: its network has time_input {start.time_input}, "
-                    f"this run {config.time_input}"
-                )
+            for name in ("lstm_hidden", "time_input"):
+                if getattr(start, name) != getattr(config, name):
+                    raise CheckpointError(
+                        f"{init}: its network has {name} {getattr(start, name)}, "
+                        f"this run {getattr(config, name)}"
+                    )
             q_net.load_state_dict(start.state_dict())
             target.load_state_dict(q_net.state_dict())
             log.info("network initialised from %s", config.init_from)

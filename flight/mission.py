@@ -23,7 +23,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from agent.env import ACTION_NAMES, AGENT_SIZE, LEFT, REQUEST, RIGHT, STAY, draw_state
+from agent.env import (
+    ACTION_NAMES,
+    AGENT_SIZE,
+    LEFT,
+    REQUEST,
+    RIGHT,
+    STAY,
+    draw_state,
+    observation,
+)
 from agent.orbit import OrbitConfig
 from flight import recording
 from flight.annotations import AnnotationLog
@@ -153,13 +162,7 @@ class Mission:
         time budget."""
         view84 = cv2.resize(image, (AGENT_SIZE, AGENT_SIZE), interpolation=cv2.INTER_AREA)
         state = draw_state(view84, self.tracked, dets, AGENT_SIZE / image.shape[1])
-        position = self.config.orbit.azimuth_deg(self.view) / 360.0
-        spent = min(1.0, step / self.config.steps)
-        return {
-            "image": state,
-            "position": np.array([position], dtype=np.float32),
-            "time": np.array([spent], dtype=np.float32),
-        }
+        return observation(state, self.config.orbit, self.view, step, self.config.steps)
 
     def _info(self, step: int, trained: bool) -> dict[str, Any]:
         return {
