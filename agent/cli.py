@@ -212,6 +212,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--demo-margin", "demo_margin", "float", 0.8, "DQfD margin of the guide's action"),
     ("--init-from", "init_from", "str", None, "start from this checkpoint's network"),
     ("--curriculum", "curriculum", "range", (10, 20), "obstacles at first and last episode"),
+    ("--decoys", "decoys", "range", (0, 0), "decoys per training scene (drawn per episode)"),
     ("--eval-every", "eval_every", "non_negative", 100, "episodes between evaluations (0: off)"),
     ("--eval-episodes", "eval_episodes", "positive", 5, "held-out episodes per evaluation"),
     ("--checkpoint-every", "checkpoint_every", "positive", 50, "episodes between checkpoints"),

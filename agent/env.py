@@ -24,7 +24,7 @@ recorded real orbit). AP is only recomputed after a training round: nothing else
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import cv2
@@ -186,11 +186,15 @@ class OrbitEnv(gym.Env):
         return self._observation(), self._info(trained=False, requested=False)
 
     def _scene_config(self, options: dict[str, Any]) -> SceneConfig:
+        """The configured scene with ``options["n_obs"]`` and ``options["decoys"]`` applied."""
+        changes: dict[str, Any] = {}
         n_obs = options.get("n_obs")
-        if n_obs is None:
-            return self.config.scene
-        lo, hi = (n_obs, n_obs) if isinstance(n_obs, int) else n_obs
-        return SceneConfig(**{**self.config.scene.__dict__, "n_obs": (int(lo), int(hi))})
+        if n_obs is not None:
+            lo, hi = (n_obs, n_obs) if isinstance(n_obs, int) else n_obs
+            changes["n_obs"] = (int(lo), int(hi))
+        if options.get("decoys") is not None:
+            changes["decoys"] = int(options["decoys"])
+        return replace(self.config.scene, **changes) if changes else self.config.scene
 
     def _evaluate(self) -> None:
         """AP over all views, keeping the detections (the current view's feed the state)."""

@@ -132,6 +132,10 @@ class TrainConfig:
     curriculum_spread: int = 2
     """Episode e draws n_obs uniformly from [level(e) - spread, level(e)] (at least 0): scenes
     vary at each level, and the hardest scenes come only at the end."""
+    decoys: tuple[int, int] = (0, 0)
+    """Decoys (subject look-alikes) per training scene, drawn uniformly from this range per
+    episode; 0-0: the paper's scenes. The hard test set has 2, which a run trained on none
+    meets only there (README: harder scenes)."""
     budget: int = 100
     """Time budget T of each episode; the step cap is 4 T, as in evaluation."""
     w_p: float = 0.8
@@ -178,6 +182,8 @@ class TrainConfig:
             raise ValueError("need 0 < epsilon_fraction <= 1 and 0 <= gamma <= 1")
         if min(self.curriculum) < 0 or self.curriculum_spread < 0 or self.eval_every < 0:
             raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
+        if not 0 <= self.decoys[0] <= self.decoys[1] <= 10:
+            raise ValueError(f"decoys must be a range within 0-10, got {self.decoys}")
         if not 0.0 <= self.guide_fraction <= 1.0:
             raise ValueError(f"guide_fraction must be in [0, 1], got {self.guide_fraction}")
         if self.demo_weight < 0.0 or self.demo_margin < 0.0:
@@ -190,6 +196,7 @@ class TrainConfig:
             make_policy(name)  # ValueError names an unknown strategy
         object.__setattr__(self, "guides", tuple(str(v) for v in self.guides))
         object.__setattr__(self, "curriculum", tuple(int(v) for v in self.curriculum))
+        object.__setattr__(self, "decoys", tuple(int(v) for v in self.decoys))
         object.__setattr__(self, "eval_n_obs", tuple(int(v) for v in self.eval_n_obs))
 
     def env_config(self) -> EnvConfig:
@@ -244,7 +251,10 @@ def reset_arguments(
     reset_seed, scene_seed = episode_seeds(config, episode)
     if fixed_space is not None:
         return reset_seed, {"space": fixed_space, "scene_seed": config.fixed_scene}
-    return reset_seed, {"scene_seed": scene_seed, "n_obs": n_obs_at(config, episode)}
+    lo, hi = config.decoys  # a stream of its own, so 0-0 leaves every other draw as it was
+    decoys = int(np.random.default_rng([config.seed, episode, 2]).integers(lo, hi + 1))
+    return reset_seed, {"scene_seed": scene_seed, "n_obs": n_obs_at(config, episode),
+                        "decoys": decoys}  # fmt: skip
 
 
 def stored_states(

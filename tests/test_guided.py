@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,12 +13,14 @@ from tiny_training import tiny_config
 
 from agent.checkpoint import CheckpointError, load_checkpoint
 from agent.dqn import QNetwork, margin_loss, td_loss
-from agent.env import REQUEST, RIGHT, STAY
+from agent.env import REQUEST, RIGHT, STAY, EnvConfig, OrbitEnv
 from agent.policies import AskStayPolicy, make_policy
 from agent.replay import SequenceReplay
-from agent.train import TrainConfig, guide_for, train
+from agent.train import TrainConfig, guide_for, reset_arguments, train
 from agent.training_support import to_tensors
 from curiosity_cli import main
+from sitl.scene import render_space
+from sitl.world import SceneConfig
 
 
 def state(is_tracked: bool) -> dict[str, np.ndarray]:
@@ -68,6 +71,32 @@ def test_guides_are_drawn_per_episode_repeatably() -> None:
     half = TrainConfig(guides=names, guide_fraction=0.5, seed=3)
     guided = sum(guide_for(half, e) is not None for e in range(400))
     assert 160 < guided < 240
+
+
+def test_training_scenes_draw_their_decoys_per_episode(env_for_decoys: OrbitEnv) -> None:
+    plain = [reset_arguments(TrainConfig(), e) for e in range(40)]
+    assert {options["decoys"] for _, options in plain} == {0}
+    baited_config = TrainConfig(decoys=(0, 2))
+    baited = [reset_arguments(baited_config, e) for e in range(40)]
+    assert {options["decoys"] for _, options in baited} == {0, 1, 2}
+    assert baited == [reset_arguments(baited_config, e) for e in range(40)]  # repeatable
+    # Only the decoys differ: the episode's seeds and obstacles are those of a plain run.
+    strip = [(seed, {k: v for k, v in o.items() if k != "decoys"}) for seed, o in baited]
+    assert strip == [(seed, {k: v for k, v in o.items() if k != "decoys"}) for seed, o in plain]
+    seed, options = next(a for a in baited if a[1]["decoys"] == 2)
+    env_for_decoys.reset(seed=seed, options=options)
+    scene = SceneConfig(n_obs=options["n_obs"], decoys=2)
+    drawn = render_space(scene, options["scene_seed"]).views
+    assert np.array_equal(env_for_decoys.space.views, drawn)
+    plain_views = render_space(replace(scene, decoys=0), options["scene_seed"]).views
+    assert not np.array_equal(env_for_decoys.space.views, plain_views)
+    with pytest.raises(ValueError, match="decoys must be a range"):
+        TrainConfig(decoys=(2, 1))
+
+
+@pytest.fixture(scope="module")
+def env_for_decoys() -> OrbitEnv:
+    return OrbitEnv(EnvConfig(budget=5, max_steps=10))
 
 
 @pytest.mark.parametrize(
