@@ -16,7 +16,8 @@ from agent.dqn import QNetwork, margin_loss, td_loss
 from agent.env import REQUEST, RIGHT, STAY, EnvConfig, OrbitEnv
 from agent.policies import AskStayPolicy, make_policy
 from agent.replay import SequenceReplay
-from agent.train import TrainConfig, guide_for, reset_arguments, train
+from agent.schedule import guide_for, reset_arguments
+from agent.train import TrainConfig, train
 from agent.training_support import to_tensors
 from curiosity_cli import main
 from sitl.scene import render_space
