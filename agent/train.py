@@ -90,10 +90,11 @@ class TrainConfig:
     a sequence's own 16 steps can inform a value (an ask answered "not visible", stays made),
     though the agent acts on whole episodes from one state. Runs from before this field had
     it off (``training_support.ADDED_FIELDS``)."""
-    time_input: bool = False
+    time_input: bool = True
     """The network also reads the share of the time budget spent (``agent.dqn``; not in the
     paper): with it the state is Markov for the finite budget, so "label a second view once
-    the first has had enough rounds" needs no counting in the LSTM. Off: the paper's inputs."""
+    the first has had enough rounds" needs no counting in the LSTM. Off: the paper's inputs.
+    On by default since the shipped agent has it; runs from before this field had it off."""
     replay_steps: int = 30_000
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000
@@ -110,14 +111,15 @@ class TrainConfig:
     epsilon_end: float = 0.1
     epsilon_fraction: float = 0.4
     """Epsilon falls linearly from start to end over this fraction of the episodes, then stays."""
-    guides: tuple[str, ...] = ()
+    guides: tuple[str, ...] = ("ask2stay50gap10", "ask3stay30gap5")
     """Rule strategies (``make_policy`` names such as ``ask2stay20gap10``) that play a share of
     the training episodes in the agent's place; each guided episode draws one and plays it
     without exploration noise (a random ask is one the rule never makes up for). Q-learning is
     off-policy, so the learner values their sequences as well as its own: epsilon-greedy alone
     almost never strings together an ask and the twenty stays that make it pay."""
-    guide_fraction: float = 0.0
-    """Share of the training episodes played by a guide (0: the paper's exploration alone)."""
+    guide_fraction: float = 0.25
+    """Share of the training episodes played by a guide (0: the paper's exploration alone).
+    The defaults, with ``time_input``, are the shipped agent's recipe."""
     demo_weight: float = 0.0
     """Weight of DQfD's large-margin loss on the guides' steps (Hester et al. 2018; 0: off, so
     their episodes are plain off-policy data); DQfD uses 1. At 1 with the ask-and-stay rules

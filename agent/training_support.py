@@ -29,9 +29,16 @@ log = logging.getLogger(__name__)
 
 SCENE_SEEDS = (1_000_000, 9_000_000)
 """Training scene seeds: above ``curiosity evaluate``'s sessions 0-999, below pretraining's."""
-ADDED_FIELDS: dict[str, Any] = {"stored_state": False, "time_input": False, "decoys": (0, 0)}
-"""TrainConfig fields added after runs were made, with the value those runs had: a stored
-configuration without one resumes with this value, not with today's default."""
+ADDED_FIELDS: dict[str, Any] = {
+    "stored_state": False,
+    "time_input": False,
+    "guides": (),
+    "guide_fraction": 0.0,
+    "decoys": (0, 0),
+}
+"""TrainConfig fields added (or whose default changed) after runs were made, with the value
+those runs had: a stored configuration without one resumes with this value, not with
+today's default."""
 
 
 @contextlib.contextmanager

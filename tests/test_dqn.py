@@ -24,7 +24,7 @@ from agent.env import OrbitEnv
 from agent.policies import make_policy
 from agent.replay import SequenceReplay
 from agent.train import TrainConfig, train
-from agent.training_support import checkpoint_state, to_tensors
+from agent.training_support import ADDED_FIELDS, checkpoint_state, to_tensors
 from curiosity_cli import main
 from sitl.scene import render_space
 from sitl.world import SceneConfig
@@ -356,16 +356,21 @@ def test_resume_after_ctrl_c_continues_exactly(
         train(config, tmp_path / "b", progress=False)
 
 
-def test_a_run_from_before_stored_states_resumes_without_them(tmp_path: Path) -> None:
-    # A checkpoint written before TrainConfig.stored_state existed trained without stored
-    # states: `curiosity train --resume` goes on that way, not with today's default.
-    path = train(tiny_config(episodes=1, stored_state=False), tmp_path, progress=False)
+def test_a_run_from_before_added_fields_resumes_as_it_was(tmp_path: Path) -> None:
+    # A checkpoint written before TrainConfig.stored_state, time_input, decoys and the guided
+    # defaults existed trained without them: `curiosity train --resume` goes on that way, not
+    # with today's defaults.
+    old = {"stored_state": False, "time_input": False, "guides": (), "guide_fraction": 0.0}
+    path = train(tiny_config(episodes=1, **old), tmp_path, progress=False)
     state = torch.load(path, weights_only=True)
-    del state["config"]["stored_state"]
+    for name in ADDED_FIELDS:
+        del state["config"][name]
     save_checkpoint(state, path)
     assert main(["train", "--out", str(tmp_path), "--resume", "--episodes", "2"]) == 0
     resumed = torch.load(path, weights_only=True)
-    assert resumed["counters"]["episode"] == 2 and resumed["config"]["stored_state"] is False
+    assert resumed["counters"]["episode"] == 2
+    assert {k: resumed["config"][k] for k in old} == old
+    assert tuple(resumed["config"]["decoys"]) == (0, 0)
     with pytest.raises(CheckpointError, match="stored_state"):
         train(tiny_config(episodes=2), tmp_path, resume=True, progress=False)
 

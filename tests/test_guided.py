@@ -64,7 +64,7 @@ def test_ask_stay_rule_waits_for_the_gap() -> None:
 
 def test_guides_are_drawn_per_episode_repeatably() -> None:
     names = ("ask2stay20gap10", "ask3stay30gap5")
-    assert all(guide_for(TrainConfig(), e) is None for e in range(50))
+    assert all(guide_for(TrainConfig(guide_fraction=0.0), e) is None for e in range(50))
     always = TrainConfig(guides=names, guide_fraction=1.0)
     drawn = [guide_for(always, e).name for e in range(60)]
     assert set(drawn) == set(names)
@@ -103,7 +103,7 @@ def env_for_decoys() -> OrbitEnv:
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
-        ({"guide_fraction": 0.5}, "guides must name"),
+        ({"guides": (), "guide_fraction": 0.5}, "guides must name"),
         ({"guides": ("oracle",), "guide_fraction": 0.5}, "rule strategies"),
         ({"guides": ("dragon",), "guide_fraction": 0.5}, "unknown strategy 'dragon'"),
         ({"guides": ("jump7",), "guide_fraction": 1.5}, "guide_fraction must be in"),
@@ -159,7 +159,7 @@ def test_a_warm_start_that_does_not_fit_is_refused_naming_the_file(tmp_path: Pat
     with pytest.raises(CheckpointError, match=r"checkpoint\.pt: its network has lstm_hidden 16"):
         train(tiny(init_from=str(first), lstm_hidden=32), tmp_path / "b", progress=False)
     with pytest.raises(CheckpointError, match=r"checkpoint\.pt: its network has time_input"):
-        train(tiny(init_from=str(first), time_input=True), tmp_path / "d", progress=False)
+        train(tiny(init_from=str(first), time_input=False), tmp_path / "d", progress=False)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         train(tiny(init_from=str(tmp_path / "none.pt")), tmp_path / "c", progress=False)
 
