@@ -188,6 +188,7 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
 # Defaults are written out so that --help needs no torch import; tests/test_dqn.py checks them
 # against TrainConfig. Options are None unless given, so that a resumed run keeps its stored
 # configuration and changes only what is given again.
+GUIDES = ("ask2stay50gap10", "ask3stay30gap5")
 TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--episodes", "episodes", "positive", 2000, "training episodes in all"),
     ("--seed", "seed", "non_negative", 0, "run seed (init, exploration, scenes)"),
@@ -206,20 +207,8 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--epsilon-start", "epsilon_start", "float", 1.0, "exploration rate at the first episode"),
     ("--epsilon-end", "epsilon_end", "float", 0.1, "exploration rate after the decay"),
     ("--epsilon-fraction", "epsilon_fraction", "float", 0.4, "episodes fraction of eps decay"),
-    (
-        "--guides",
-        "guides",
-        "names",
-        ("ask2stay50gap10", "ask3stay30gap5"),
-        "rule strategies that play guided episodes (comma list)",
-    ),
-    (
-        "--guide-fraction",
-        "guide_fraction",
-        "float",
-        0.25,
-        "share of episodes guides play",
-    ),
+    ("--guides", "guides", "names", GUIDES, "rules that play guided episodes (comma list)"),
+    ("--guide-fraction", "guide_fraction", "float", 0.25, "share of episodes guides play"),
     ("--demo-weight", "demo_weight", "float", 0.0, "DQfD margin-loss weight on guided steps"),
     ("--demo-margin", "demo_margin", "float", 0.8, "DQfD margin of the guide's action"),
     ("--init-from", "init_from", "str", None, "start from this checkpoint's network"),

@@ -137,7 +137,7 @@ class TrainConfig:
     decoys: tuple[int, int] = (0, 0)
     """Decoys (subject look-alikes) per training scene, drawn uniformly from this range per
     episode; 0-0: the paper's scenes. The hard test set has 2, which a run trained on none
-    meets only there (README: harder scenes)."""
+    meets only there; two runs with 0-2 validated no better on it (README: decoys)."""
     budget: int = 100
     """Time budget T of each episode; the step cap is 4 T, as in evaluation."""
     w_p: float = 0.8
