@@ -3,6 +3,14 @@
 The Q-network is recurrent, so the policy keeps the LSTM state from step to step of an episode
 and clears it in :meth:`AgentPolicy.reset`: the zero state is also where every training
 sequence that starts at an episode's beginning starts, so acting and learning agree.
+
+Besides the mask on stays with nothing tracked (``agent.dqn.allowed_actions``), the policy
+never asks twice at a view without moving in between. The operator's answer for a view cannot
+change while the drone stays on it: after a box the tracker already holds that box (a stay
+trains on it for free), and after "not visible" the answer would be "not visible" again. The
+network has no such mask in training, and its greedy action sometimes repeated the ask, up to
+14 times in a row at an obstructed view. The check needs the policy's own last actions, which
+the state image does not show, so it lives here and not in the network's mask.
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ import torch
 
 from agent.checkpoint import load_checkpoint, network_from_checkpoint
 from agent.dqn import LSTMState, QNetwork, allowed_actions
+from agent.env import LEFT, REQUEST, RIGHT
 
 Observation = dict[str, np.ndarray]
 
@@ -38,23 +47,30 @@ class AgentPolicy:
 
     name = "agent"
 
-    def __init__(self, network: QNetwork, epsilon: float = 0.0) -> None:
+    def __init__(self, network: QNetwork, epsilon: float = 0.0, repeat_asks: bool = False) -> None:
+        """``repeat_asks``: let the network ask again at a view without moving (the module
+        docstring says why not), as in training."""
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
         self.network = network.eval()
         self.epsilon = epsilon
+        self.repeat_asks = repeat_asks
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, epsilon: float = 0.0) -> AgentPolicy:
+    def from_checkpoint(
+        cls, path: str | Path, epsilon: float = 0.0, repeat_asks: bool = False
+    ) -> AgentPolicy:
         """Load the network of a training checkpoint (weights_only; CheckpointError names a
         malformed file)."""
         state = load_checkpoint(Path(path))
-        return cls(network_from_checkpoint(state, Path(path)), epsilon=epsilon)
+        network = network_from_checkpoint(state, Path(path))
+        return cls(network, epsilon=epsilon, repeat_asks=repeat_asks)
 
     def reset(self, seed: int | None = None) -> None:
         self._state: LSTMState | None = None
         self._rng = np.random.default_rng(seed)
+        self._asked_here = False  # asked at this view since the last move
 
     def q_values(self, observation: Observation) -> np.ndarray:
         """Q values of the four actions here, advancing the LSTM state by one step."""
@@ -66,9 +82,17 @@ class AgentPolicy:
     def act(self, observation: Observation, info: dict[str, Any]) -> int:
         q = self.q_values(observation)  # always: the LSTM must see every step
         allowed = allowed_actions(torch.from_numpy(observation["image"])).numpy()
+        if self._asked_here and not self.repeat_asks:
+            allowed[REQUEST] = False
         if self.epsilon and self._rng.random() < self.epsilon:
-            return int(self._rng.choice(np.flatnonzero(allowed)))
-        return int(np.where(allowed, q, -np.inf).argmax())
+            action = int(self._rng.choice(np.flatnonzero(allowed)))
+        else:
+            action = int(np.where(allowed, q, -np.inf).argmax())
+        if action == REQUEST:
+            self._asked_here = True
+        elif action in (LEFT, RIGHT):
+            self._asked_here = False
+        return action
 
 
 __all__ = ["AgentPolicy", "observation_tensors"]

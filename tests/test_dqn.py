@@ -20,7 +20,7 @@ from agent.checkpoint import (
     save_checkpoint,
 )
 from agent.dqn import QNetwork, double_q_targets, latter_half_mask, sequence_loss, td_loss
-from agent.env import OrbitEnv
+from agent.env import LEFT, REQUEST, RIGHT, EnvConfig, OrbitEnv
 from agent.policies import make_policy
 from agent.replay import SequenceReplay
 from agent.train import TrainConfig, train
@@ -438,6 +438,35 @@ def test_stay_is_masked_where_nothing_is_tracked() -> None:
     target_q = torch.tensor([[5.0, -1.0, 0.0, 0.0], [5.0, -1.0, 0.0, 0.0]])
     t = double_q_targets(q, target_q, torch.zeros(2), torch.zeros(2), 0.5, allowed)
     assert t.tolist() == [-0.5, 2.5]
+
+
+def test_the_policy_never_asks_twice_at_a_view_without_moving() -> None:
+    # A network that always values asking highest, then moving right, in the real environment
+    # on a real scene: it asks once at each view and moves on; with repeat_asks it only asks.
+    torch.manual_seed(0)
+    eager = QNetwork(lstm_hidden=16).eval()
+    with torch.no_grad():
+        eager.advantage.weight.zero_()
+        eager.advantage.bias.copy_(torch.tensor([1.0, 3.0, 0.0, 2.0]))  # stay, ask, L, R
+    env = OrbitEnv(EnvConfig(budget=40, max_steps=80))
+
+    def actions(policy: AgentPolicy) -> list[int]:
+        obs, info = env.reset(seed=1, options={"scene_seed": 77, "n_obs": (12, 12)})
+        policy.reset(seed=1)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(policy.act(obs, info))
+            done = terminated or truncated
+        return env.actions
+
+    masked_run = actions(AgentPolicy(eager))
+    moves = [i for i, a in enumerate(masked_run) if a in (LEFT, RIGHT)] + [len(masked_run)]
+    asks = [i for i, a in enumerate(masked_run) if a == REQUEST]
+    assert asks and moves[0] < len(masked_run)  # it asked and moved: the test is not vacuous
+    # Between two moves there is at most one ask.
+    spans = zip([-1, *moves], moves, strict=False)
+    assert all(sum(m0 < i < m1 for i in asks) <= 1 for m0, m1 in spans)
+    assert set(actions(AgentPolicy(eager, repeat_asks=True))) == {REQUEST}
 
 
 def test_export_keeps_only_the_policy(tmp_path: Path) -> None:
