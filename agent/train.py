@@ -62,6 +62,7 @@ from agent.training_support import (
     load_training_state,
     to_tensors,
 )
+from sitl.world import SceneConfig
 
 log = logging.getLogger(__name__)
 
@@ -184,8 +185,10 @@ class TrainConfig:
             raise ValueError("need 0 < epsilon_fraction <= 1 and 0 <= gamma <= 1")
         if min(self.curriculum) < 0 or self.curriculum_spread < 0 or self.eval_every < 0:
             raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
-        if not 0 <= self.decoys[0] <= self.decoys[1] <= 10:
-            raise ValueError(f"decoys must be a range within 0-10, got {self.decoys}")
+        if self.decoys[0] > self.decoys[1]:
+            raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
+        for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run
+            SceneConfig(decoys=n)
         if not 0.0 <= self.guide_fraction <= 1.0:
             raise ValueError(f"guide_fraction must be in [0, 1], got {self.guide_fraction}")
         if self.demo_weight < 0.0 or self.demo_margin < 0.0:

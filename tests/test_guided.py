@@ -81,9 +81,12 @@ def test_training_scenes_draw_their_decoys_per_episode(env_for_decoys: OrbitEnv)
     baited = [reset_arguments(baited_config, e) for e in range(40)]
     assert {options["decoys"] for _, options in baited} == {0, 1, 2}
     assert baited == [reset_arguments(baited_config, e) for e in range(40)]  # repeatable
+
     # Only the decoys differ: the episode's seeds and obstacles are those of a plain run.
-    strip = [(seed, {k: v for k, v in o.items() if k != "decoys"}) for seed, o in baited]
-    assert strip == [(seed, {k: v for k, v in o.items() if k != "decoys"}) for seed, o in plain]
+    def without_decoys(arguments: list) -> list:
+        return [(seed, {k: v for k, v in o.items() if k != "decoys"}) for seed, o in arguments]
+
+    assert without_decoys(baited) == without_decoys(plain)
     seed, options = next(a for a in baited if a[1]["decoys"] == 2)
     env_for_decoys.reset(seed=seed, options=options)
     scene = SceneConfig(n_obs=options["n_obs"], decoys=2)
@@ -93,6 +96,8 @@ def test_training_scenes_draw_their_decoys_per_episode(env_for_decoys: OrbitEnv)
     assert not np.array_equal(env_for_decoys.space.views, plain_views)
     with pytest.raises(ValueError, match="decoys must be a range"):
         TrainConfig(decoys=(2, 1))
+    with pytest.raises(ValueError, match=r"decoys must be in \[0, 10\]"):
+        TrainConfig(decoys=(0, 11))
 
 
 @pytest.fixture(scope="module")
