@@ -80,10 +80,23 @@ def network_from_checkpoint(state: dict[str, Any], path: Path, key: str = "netwo
     return net.eval()
 
 
-def export_policy(checkpoint: Path, out: Path) -> Path:
+def average_key(decay: float) -> str:
+    """How a decay is named in checkpoints, snapshot files and ``curiosity export --average``."""
+    return f"{decay:g}"
+
+
+def export_policy(checkpoint: Path, out: Path, average: float | None = None) -> Path:
     """Write only what a policy needs (``POLICY_KEYS``) from a training checkpoint: a file a
-    quarter the size, which is what ships as the package's agent."""
+    quarter the size, which is what ships as the package's agent. ``average``: export the
+    weight average of that decay (``agent.weight_average``) in place of the network."""
     state = load_checkpoint(Path(checkpoint))
+    if average is not None:
+        averaged = state.get("averaged") or {}
+        key = average_key(average)
+        if key not in averaged:
+            kept = ", ".join(averaged) or "none"
+            raise CheckpointError(f"{checkpoint}: no weight average {key} (it keeps: {kept})")
+        state = {**state, "network": averaged[key]}
     network_from_checkpoint(state, Path(checkpoint))  # refuse a network that does not fit
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint({k: state[k] for k in POLICY_KEYS}, Path(out))
@@ -111,6 +124,7 @@ def restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
 __all__ = [
     "FORMAT",
     "CheckpointError",
+    "average_key",
     "export_policy",
     "load_checkpoint",
     "network_from_checkpoint",

@@ -64,6 +64,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     x.add_argument("--checkpoint", type=Path, required=True, help="training checkpoint.pt")
     x.add_argument("--out", type=Path, default=None, help="policy file (default: the shipped one)")
+    x.add_argument(
+        "--average",
+        type=float,
+        default=None,
+        help="export the weight average of this decay (the run's --averages) instead of the "
+        "network",
+    )
     x.set_defaults(run=run_export, subparser=x)
 
 
@@ -216,6 +223,8 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--decoys", "decoys", "range", (0, 0), "decoys per training scene (drawn per episode)"),
     ("--eval-every", "eval_every", "non_negative", 100, "episodes between evaluations (0: off)"),
     ("--eval-episodes", "eval_episodes", "positive", 5, "held-out episodes per evaluation"),
+    ("--averages", "averages", "floats", (), "decays of weight averages kept (comma list)"),
+    ("--snapshot-every", "snapshot_every", "non_negative", 0, "episodes between snapshots"),
     ("--checkpoint-every", "checkpoint_every", "positive", 50, "episodes between checkpoints"),
     ("--threads", "threads", "positive", 2, "torch threads"),
     ("--detector", "detector", "str", "fast", "trainee detector (fast, naive, ssd300)"),
@@ -236,6 +245,15 @@ def parse_names(text: str) -> tuple[str, ...]:
     return names
 
 
+def parse_floats(text: str) -> tuple[float, ...]:
+    """argparse type: a comma-separated list of numbers, possibly empty (``--averages ''``)."""
+    try:
+        return tuple(float(n) for n in split_names(text))
+    except ValueError:
+        message = f"expected comma-separated numbers, got {text!r}"
+        raise argparse.ArgumentTypeError(message) from None
+
+
 def parse_bool(text: str) -> bool:
     """argparse type: yes/no, true/false, on/off or 1/0."""
     value = {"yes": True, "true": True, "on": True, "1": True,
@@ -248,7 +266,7 @@ def parse_bool(text: str) -> bool:
 def register_train(sub: argparse._SubParsersAction) -> None:
     types = {"positive": positive_int, "non_negative": non_negative_int, "float": float,
              "range": parse_range, "str": str, "names": parse_names,
-             "bool": parse_bool}  # fmt: skip
+             "bool": parse_bool, "floats": parse_floats}  # fmt: skip
     t = sub.add_parser(
         "train",
         help="train the curiosity agent (recurrent double dueling DQN)",
@@ -260,7 +278,7 @@ def register_train(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--out", type=Path, required=True, help="output directory")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     for flag, _field, kind, default, text in TRAIN_OPTIONS:
-        sep = "," if kind == "names" else "-"
+        sep = "," if kind in ("names", "floats") else "-"
         shown = sep.join(map(str, default)) if isinstance(default, tuple) else default
         shown = "none" if shown in ("", None) else shown
         t.add_argument(flag, type=types[kind], default=None, help=f"{text} (default {shown})")
@@ -318,7 +336,7 @@ def run_export(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     from agent.policies import DEFAULT_AGENT
 
     try:
-        print(export_policy(args.checkpoint, args.out or DEFAULT_AGENT))
+        print(export_policy(args.checkpoint, args.out or DEFAULT_AGENT, args.average))
     except CheckpointError as exc:
         parser.error(f"--checkpoint: {exc}")
     return 0

@@ -62,6 +62,7 @@ from agent.training_support import (
     load_training_state,
     to_tensors,
 )
+from agent.weight_average import WeightAverages
 from sitl.world import SceneConfig
 
 log = logging.getLogger(__name__)
@@ -155,6 +156,14 @@ class TrainConfig:
     """Evaluation session seed, as ``curiosity evaluate --seed``: scenes 1000 s + i."""
     eval_n_obs: tuple[int, int] = (10, 15)
     """Obstacles of the evaluation scenes (the paper's evaluation distribution)."""
+    averages: tuple[float, ...] = ()
+    """Decays of Polyak-averaged copies of the network kept beside it (``agent.weight_average``;
+    not in the paper), e.g. 0.995 averages over about the last 200 updates. They never act or
+    enter the targets, so they change nothing that is learned; they are snapshot and can be
+    exported (``curiosity export --average D``). Empty: none."""
+    snapshot_every: int = 0
+    """Episodes between policy snapshots of the network and of each average, written to
+    ``DIR/snapshots/`` for validation after the run (0: none)."""
     checkpoint_every: int = 50
     """Episodes between checkpoints (one is always written at the end, and on Ctrl-C); each
     rewrites the replay file too (about 1 GB when full)."""
@@ -189,6 +198,11 @@ class TrainConfig:
             raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
         for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run
             SceneConfig(decoys=n)
+        if any(not 0.0 < d < 1.0 for d in self.averages) or self.snapshot_every < 0:
+            raise ValueError(
+                f"averages must be decays in (0, 1) and snapshot_every >= 0, got "
+                f"{self.averages} and {self.snapshot_every}"
+            )
         if not 0.0 <= self.guide_fraction <= 1.0:
             raise ValueError(f"guide_fraction must be in [0, 1], got {self.guide_fraction}")
         if self.demo_weight < 0.0 or self.demo_margin < 0.0:
@@ -200,6 +214,7 @@ class TrainConfig:
                 raise ValueError(f"guides must be rule strategies, got {name!r}")
             make_policy(name)  # ValueError names an unknown strategy
         object.__setattr__(self, "guides", tuple(str(v) for v in self.guides))
+        object.__setattr__(self, "averages", tuple(float(v) for v in self.averages))
         object.__setattr__(self, "curriculum", tuple(int(v) for v in self.curriculum))
         object.__setattr__(self, "decoys", tuple(int(v) for v in self.decoys))
         object.__setattr__(self, "eval_n_obs", tuple(int(v) for v in self.eval_n_obs))
@@ -212,7 +227,15 @@ class TrainConfig:
 
 # Fields that may change on resume: they do not change what is learned.
 RESUMABLE_CHANGES = frozenset(
-    {"episodes", "eval_every", "eval_episodes", "checkpoint_every", "rerun"}
+    {
+        "episodes",
+        "eval_every",
+        "eval_episodes",
+        "checkpoint_every",
+        "rerun",
+        "averages",
+        "snapshot_every",
+    }
 )
 
 
@@ -285,6 +308,10 @@ def train(
             q_net.load_state_dict(start.state_dict())
             target.load_state_dict(q_net.state_dict())
             log.info("network initialised from %s", config.init_from)
+        averages = WeightAverages(q_net, config.averages)
+        if resume:
+            for key in averages.load(state.get("averaged"), q_net):
+                log.info("average %s starts at the resumed network", key)
         train_log = TrainLog(
             out_dir, recording_id, counters["episode"] if resume else None, rerun=config.rerun
         )
@@ -327,12 +354,15 @@ def train(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(q_net.parameters(), config.max_grad_norm)
             optimizer.step()
+            averages.update(q_net)
             counters["updates"] += 1
             if counters["updates"] % config.target_update_every == 0:
                 target.load_state_dict(q_net.state_dict())
             return float(loss.detach())
 
-        snapshot = checkpoint_state(q_net, target, optimizer, counters, rng, config, recording_id)
+        snapshot = checkpoint_state(
+            q_net, target, optimizer, counters, rng, config, recording_id, averages.state()
+        )
         if not resume:
             checkpoint(snapshot)
         try:
@@ -428,9 +458,14 @@ def train(
                     evaluator = evaluator or Evaluator(config)
                     train_log.evaluation({"episode": done, **evaluator(q_net)})
                 snapshot = checkpoint_state(
-                    q_net, target, optimizer, counters, rng, config, recording_id
-                )
+                    q_net, target, optimizer, counters, rng, config, recording_id,
+                    averages.state(),
+                )  # fmt: skip
                 replay_dirty = False
+                if config.snapshot_every and done // config.snapshot_every > first // (
+                    config.snapshot_every
+                ):
+                    averages.snapshot(q_net, out_dir / "snapshots", done)
                 if done // config.checkpoint_every > first // config.checkpoint_every:
                     checkpoint(snapshot)
         except KeyboardInterrupt:

@@ -35,6 +35,8 @@ ADDED_FIELDS: dict[str, Any] = {
     "guides": (),
     "guide_fraction": 0.0,
     "decoys": (0, 0),
+    "averages": (),
+    "snapshot_every": 0,
 }
 """TrainConfig fields added (or whose default changed) after runs were made, with the value
 those runs had: a stored configuration without one resumes with this value, not with
@@ -100,8 +102,10 @@ def checkpoint_state(
     rng: np.random.Generator,
     config: TrainConfig,
     recording_id: str,
+    averaged: dict[str, dict[str, torch.Tensor]] | None = None,
 ) -> dict[str, Any]:
-    """A copy of everything training needs to continue from here (see agent.checkpoint)."""
+    """A copy of everything training needs to continue from here (see agent.checkpoint);
+    ``averaged``: the weight averages' state dicts by decay (``agent.weight_average``)."""
     return {
         "format": FORMAT,
         "lstm_hidden": q_net.lstm_hidden,
@@ -113,6 +117,7 @@ def checkpoint_state(
         "config": asdict(config),
         "replay_token": replay_token(counters),
         "recording_id": recording_id,
+        "averaged": averaged or {},
     }
 
 

@@ -318,8 +318,9 @@ def test_resume_after_ctrl_c_continues_exactly(
     # checkpoint_every=3 so that the stop writes a checkpoint off schedule; it comes right
     # after the evaluation at episode 2, which the resumed log must keep
     config = tiny_config(
-        checkpoint_every=3, stored_state=stored_state, eval_every=2, eval_episodes=1
-    )
+        checkpoint_every=3, stored_state=stored_state, eval_every=2, eval_episodes=1,
+        averages=(0.9,),
+    )  # fmt: skip
     straight = torch.load(train(config, tmp_path / "a", progress=False), weights_only=True)
 
     calls = {"n": 0}
@@ -340,9 +341,11 @@ def test_resume_after_ctrl_c_continues_exactly(
                          weights_only=True)  # fmt: skip
 
     assert resumed["counters"] == straight["counters"] and straight["counters"]["updates"] > 0
-    for key in ("network", "target"):
-        for name, value in straight[key].items():
-            assert torch.equal(value, resumed[key][name]), (key, name)
+    for key in ("network", "target", "averaged"):
+        ours = resumed["averaged"]["0.9"] if key == "averaged" else resumed[key]
+        theirs = straight["averaged"]["0.9"] if key == "averaged" else straight[key]
+        for name, value in theirs.items():
+            assert torch.equal(value, ours[name]), (key, name)
     for a, b in zip(straight["optimizer"]["state"].values(),
                     resumed["optimizer"]["state"].values(), strict=True):  # fmt: skip
         assert all(torch.equal(a[k], b[k]) for k in a)
