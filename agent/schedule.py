@@ -65,4 +65,10 @@ def reset_arguments(
                         "decoys": decoys}  # fmt: skip
 
 
-__all__ = ["episode_seeds", "epsilon_at", "guide_for", "n_obs_at", "reset_arguments"]
+def crossed(every: int, before: int, done: int) -> bool:
+    """Whether a round that took the episode count from ``before`` to ``done`` passed a
+    multiple of ``every`` (0: never); rounds of ``n_envs`` episodes need not land on one."""
+    return every > 0 and done // every > before // every
+
+
+__all__ = ["crossed", "episode_seeds", "epsilon_at", "guide_for", "n_obs_at", "reset_arguments"]

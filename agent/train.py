@@ -52,7 +52,7 @@ from agent.dqn import QNetwork, allowed_actions, masked, td_loss
 from agent.env import EnvConfig, OrbitEnv
 from agent.policies import make_policy
 from agent.replay import SequenceReplay
-from agent.schedule import epsilon_at, guide_for, n_obs_at, reset_arguments
+from agent.schedule import crossed, epsilon_at, guide_for, n_obs_at, reset_arguments
 from agent.train_log import TrainLog
 from agent.training_support import (
     Evaluator,
@@ -454,7 +454,7 @@ def train(
                     sps=f"{round_steps / elapsed:.1f}",
                 )
                 done = counters["episode"]
-                if config.eval_every and done // config.eval_every > first // config.eval_every:
+                if crossed(config.eval_every, first, done):
                     evaluator = evaluator or Evaluator(config)
                     train_log.evaluation({"episode": done, **evaluator(q_net)})
                 snapshot = checkpoint_state(
@@ -462,11 +462,9 @@ def train(
                     averages.state(),
                 )  # fmt: skip
                 replay_dirty = False
-                if config.snapshot_every and done // config.snapshot_every > first // (
-                    config.snapshot_every
-                ):
+                if crossed(config.snapshot_every, first, done):
                     averages.snapshot(q_net, out_dir / "snapshots", done)
-                if done // config.checkpoint_every > first // config.checkpoint_every:
+                if crossed(config.checkpoint_every, first, done):
                     checkpoint(snapshot)
         except KeyboardInterrupt:
             log.warning(
