@@ -223,7 +223,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--decoys", "decoys", "range", (0, 0), "decoys per training scene (drawn per episode)"),
     ("--eval-every", "eval_every", "non_negative", 100, "episodes between evaluations (0: off)"),
     ("--eval-episodes", "eval_episodes", "positive", 5, "held-out episodes per evaluation"),
-    ("--averages", "averages", "floats", (), "decays of weight averages kept (comma list)"),
+    ("--averages", "averages", "floats", (0.998,), "decays of weight averages kept (comma list)"),
     ("--snapshot-every", "snapshot_every", "non_negative", 0, "episodes between snapshots"),
     ("--checkpoint-every", "checkpoint_every", "positive", 50, "episodes between checkpoints"),
     ("--threads", "threads", "positive", 2, "torch threads"),

@@ -156,11 +156,12 @@ class TrainConfig:
     """Evaluation session seed, as ``curiosity evaluate --seed``: scenes 1000 s + i."""
     eval_n_obs: tuple[int, int] = (10, 15)
     """Obstacles of the evaluation scenes (the paper's evaluation distribution)."""
-    averages: tuple[float, ...] = ()
+    averages: tuple[float, ...] = (0.998,)
     """Decays of Polyak-averaged copies of the network kept beside it (``agent.weight_average``;
-    not in the paper), e.g. 0.995 averages over about the last 200 updates. They never act or
-    enter the targets, so they change nothing that is learned; they are snapshot and can be
-    exported (``curiosity export --average D``). Empty: none."""
+    not in the paper); 0.998 averages over about the last 500 updates (150 episodes). They
+    never act or enter the targets, so they change nothing that is learned; they are snapshot
+    and can be exported (``curiosity export --average D``). Their snapshots validated far more
+    evenly than the network's own (README: weight averaging). Empty: none."""
     snapshot_every: int = 0
     """Episodes between policy snapshots of the network and of each average, written to
     ``DIR/snapshots/`` for validation after the run (0: none)."""

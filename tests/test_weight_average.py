@@ -37,8 +37,9 @@ def test_each_update_moves_the_average_a_share_of_the_way() -> None:
 
 
 def test_averages_change_nothing_learned_and_are_snapshot_and_exported(tmp_path: Path) -> None:
-    plain = torch.load(train(tiny_config(), tmp_path / "plain", progress=False),
+    plain = torch.load(train(tiny_config(averages=()), tmp_path / "plain", progress=False),
                        weights_only=True)  # fmt: skip
+    assert plain["averaged"] == {}
     config = tiny_config(averages=(0.5,), snapshot_every=2)
     ckpt = train(config, tmp_path / "avg", progress=False)
     state = torch.load(ckpt, weights_only=True)
