@@ -160,7 +160,7 @@ class TrainConfig:
     """Decays of Polyak-averaged copies of the network kept beside it (``agent.weight_average``;
     not in the paper); 0.998 averages over about the last 500 updates (150 episodes). They
     never act or enter the targets, so they change nothing that is learned; they are snapshot
-    and can be exported (``curiosity export --average D``). Their snapshots validated far more
+    and can be exported (``curiosity export --average D``). Their snapshots validated more
     evenly than the network's own (README: weight averaging). Empty: none."""
     snapshot_every: int = 0
     """Episodes between policy snapshots of the network and of each average, written to
