@@ -7,7 +7,8 @@ None: a file from elsewhere can carry no code. Random-number states are stored a
 
 Keys: ``format``, ``lstm_hidden`` and ``network`` (all a policy needs), plus for resuming
 training ``target``, ``optimizer``, ``counters``, ``rng``, ``config`` and ``replay_token``
-(which must match the replay file beside the checkpoint).
+(which must match the replay file beside the checkpoint), and ``averaged``: the weight
+averages by decay (``agent.weight_average``; absent from files made before them).
 """
 
 from __future__ import annotations
