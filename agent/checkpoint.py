@@ -81,6 +81,16 @@ def network_from_checkpoint(state: dict[str, Any], path: Path, key: str = "netwo
     return net.eval()
 
 
+def weights_copy(network: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The network's state dict, detached and cloned: it stays as it is while training goes on."""
+    return {k: v.detach().clone() for k, v in network.state_dict().items()}
+
+
+def policy_state(network: QNetwork) -> dict[str, Any]:
+    """A policy file's content (``POLICY_KEYS``): what ``curiosity export`` writes."""
+    return {"format": FORMAT, "lstm_hidden": network.lstm_hidden, "network": weights_copy(network)}
+
+
 def average_key(decay: float) -> str:
     """How a decay is named in checkpoints, snapshot files and ``curiosity export --average``."""
     return f"{decay:g}"
@@ -129,7 +139,9 @@ __all__ = [
     "export_policy",
     "load_checkpoint",
     "network_from_checkpoint",
+    "policy_state",
     "restore_rng",
     "rng_state",
     "save_checkpoint",
+    "weights_copy",
 ]

@@ -199,11 +199,10 @@ class TrainConfig:
             raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
         for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run
             SceneConfig(decoys=n)
-        if any(not 0.0 < d < 1.0 for d in self.averages) or self.snapshot_every < 0:
-            raise ValueError(
-                f"averages must be decays in (0, 1) and snapshot_every >= 0, got "
-                f"{self.averages} and {self.snapshot_every}"
-            )
+        if any(not 0.0 < d < 1.0 for d in self.averages):
+            raise ValueError(f"averages must be decays in (0, 1), got {self.averages}")
+        if self.snapshot_every < 0:
+            raise ValueError(f"snapshot_every must be >= 0, got {self.snapshot_every}")
         if not 0.0 <= self.guide_fraction <= 1.0:
             raise ValueError(f"guide_fraction must be in [0, 1], got {self.guide_fraction}")
         if self.demo_weight < 0.0 or self.demo_margin < 0.0:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from agent.agent_policy import AgentPolicy
-from agent.checkpoint import FORMAT, CheckpointError, rng_state
+from agent.checkpoint import FORMAT, CheckpointError, rng_state, weights_copy
 from agent.dqn import QNetwork
 from agent.env import OrbitEnv, reward
 from agent.replay import SequenceReplay
@@ -109,8 +109,8 @@ def checkpoint_state(
     return {
         "format": FORMAT,
         "lstm_hidden": q_net.lstm_hidden,
-        "network": {k: v.detach().clone() for k, v in q_net.state_dict().items()},
-        "target": {k: v.detach().clone() for k, v in target.state_dict().items()},
+        "network": weights_copy(q_net),
+        "target": weights_copy(target),
         "optimizer": copy.deepcopy(optimizer.state_dict()),
         "counters": dict(counters),
         "rng": rng_state(rng),

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from agent.checkpoint import FORMAT, average_key, save_checkpoint
+from agent.checkpoint import average_key, policy_state, save_checkpoint, weights_copy
 from agent.dqn import QNetwork
 
 
@@ -30,16 +30,12 @@ class WeightAverages:
 
     @torch.no_grad()
     def update(self, network: QNetwork) -> None:
-        for decay in self.decays:
-            averaged = self.networks[average_key(decay)].parameters()
-            for avg, weight in zip(averaged, network.parameters(), strict=True):
+        for decay, averaged in zip(self.decays, self.networks.values(), strict=True):
+            for avg, weight in zip(averaged.parameters(), network.parameters(), strict=True):
                 avg.lerp_(weight, 1.0 - decay)
 
     def state(self) -> dict[str, dict[str, torch.Tensor]]:
-        return {
-            key: {k: v.detach().clone() for k, v in net.state_dict().items()}
-            for key, net in self.networks.items()
-        }
+        return {key: weights_copy(net) for key, net in self.networks.items()}
 
     def load(self, stored: dict[str, Any] | None, network: QNetwork) -> list[str]:
         """Restore the stored averages; a decay the checkpoint lacks (a run from before it was
@@ -53,21 +49,14 @@ class WeightAverages:
                 fresh.append(key)
         return fresh
 
-    def snapshot(self, network: QNetwork, directory: Path, episode: int) -> list[Path]:
+    def snapshot(self, network: QNetwork, directory: Path, episode: int) -> None:
         """Policy files (as ``curiosity export`` writes them) of the network and of each
         average: ``EPISODE.pt`` and ``EPISODE_avgDECAY.pt``, for validation after the run."""
         directory.mkdir(parents=True, exist_ok=True)
         named = {f"{episode:05d}": network}
         named.update({f"{episode:05d}_avg{k}": net for k, net in self.networks.items()})
-        paths = []
         for name, net in named.items():
-            path = directory / f"{name}.pt"
-            state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            save_checkpoint(
-                {"format": FORMAT, "lstm_hidden": net.lstm_hidden, "network": state}, path
-            )
-            paths.append(path)
-        return paths
+            save_checkpoint(policy_state(net), directory / f"{name}.pt")
 
 
 __all__ = ["WeightAverages"]

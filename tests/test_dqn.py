@@ -341,9 +341,9 @@ def test_resume_after_ctrl_c_continues_exactly(
                          weights_only=True)  # fmt: skip
 
     assert resumed["counters"] == straight["counters"] and straight["counters"]["updates"] > 0
-    for key in ("network", "target", "averaged"):
-        ours = resumed["averaged"]["0.9"] if key == "averaged" else resumed[key]
-        theirs = straight["averaged"]["0.9"] if key == "averaged" else straight[key]
+    pairs = {key: (straight[key], resumed[key]) for key in ("network", "target")}
+    pairs["average"] = (straight["averaged"]["0.9"], resumed["averaged"]["0.9"])
+    for key, (theirs, ours) in pairs.items():
         for name, value in theirs.items():
             assert torch.equal(value, ours[name]), (key, name)
     for a, b in zip(straight["optimizer"]["state"].values(),
