@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from agent.env import LEFT, REQUEST, RIGHT, STAY
+from agent.idle import idle_point
 from agent.orbit import OrbitConfig
 from agent.space import ExplorationSpace
 
@@ -55,6 +56,7 @@ def episode_behaviour(
     asked = [v for v, a in zip(views, actions, strict=True) if a == REQUEST]
     stayed = [v for v, a in zip(views, actions, strict=True) if a == STAY]
     return {
+        **_idle_behaviour(episode, actions),
         "counts": {name: actions.count(a) for a, name in ACTION_NAMES.items()},
         "asks_visible": int(sum(bool(has_subject[v]) for v in asked)),
         "asks": len(asked),
@@ -67,6 +69,31 @@ def episode_behaviour(
         "stays_after_ask": _runs_after_asks(actions),
         "views_with_subject": int(has_subject.sum()),
         "n_views": space.n_views,
+    }
+
+
+def _idle_behaviour(episode: dict[str, Any], actions: list[int]) -> dict[str, Any]:
+    """What happened after the strategy became idle (agent.idle), if the episode logged what
+    was tracked at each action (results written before it did not)."""
+    if "tracked" not in episode:
+        return {
+            "idle_known": 0,
+            "idle": 0,
+            "timed": 0,
+            "time_after_idle": 0,
+            "asks_after_idle": 0,
+            "ap_change_after_idle": 0.0,
+        }
+    p = episode["P"]
+    point = idle_point(actions, [bool(t) for t in episode["tracked"]])
+    k, time = point if point is not None else (len(actions), len(p) - 1)
+    return {
+        "idle_known": 1,
+        "idle": int(point is not None),
+        "timed": len(p) - 1,
+        "time_after_idle": len(p) - 1 - time,
+        "asks_after_idle": actions[k + 1 :].count(REQUEST),
+        "ap_change_after_idle": float(p[-1] - p[time]),
     }
 
 
@@ -94,6 +121,10 @@ def summarize_behaviour(per_episode: list[dict[str, Any]]) -> dict[str, Any]:
         "repeat_asks": _share(total["asks"] - total["asked_views"], total["asks"]),
         "stays_after_ask_mean": float(np.mean(after)) if after else None,
         "distinct_views_per_episode": total["distinct_views"] / len(per_episode),
+        "idle_episodes": _share(total["idle"], total["idle_known"]),
+        "time_after_idle": _share(total["time_after_idle"], total["timed"]),
+        "asks_after_idle": total["asks_after_idle"] if total["idle_known"] else None,
+        "ap_change_after_idle": _share(total["ap_change_after_idle"], total["idle"]),
     }
 
 
@@ -152,6 +183,9 @@ def format_behaviour(stats: dict[str, dict[str, Any]]) -> str:
         "repeat asks",
         "stays after an ask",
         "views seen",
+        "idle episodes",
+        "steps after idle",
+        "asks after idle",
     ]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, s in stats.items():
@@ -169,6 +203,9 @@ def format_behaviour(stats: dict[str, dict[str, Any]]) -> str:
             pct(s["repeat_asks"]),
             "n/a" if after is None else f"{after:.1f}",
             f"{s['distinct_views_per_episode']:.1f}",
+            pct(s["idle_episodes"]),
+            pct(s["time_after_idle"]),
+            "n/a" if s["asks_after_idle"] is None else str(s["asks_after_idle"]),
         ]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"

@@ -203,12 +203,15 @@ def run_episode(
     """Run one episode to the budget (or the step cap); returns its raw curves.
 
     ``P`` is [P_0..P_t] and ``u`` [u_1..u_t] with t = T unless the episode was truncated, in
-    which case ``truncated`` is true and :func:`summarize` pads the curves.
+    which case ``truncated`` is true and :func:`summarize` pads the curves. ``tracked[k]`` says
+    whether a box was tracked when action ``k`` was chosen (behaviour analysis needs it: a stay
+    or move trains only then).
     """
     observation, info = env.reset(seed=plan_item.seed, options=plan_item.options(spaces or {}))
     policy.reset(seed=plan_item.policy_seed)
-    done = False
+    done, tracked = False, []
     while not done:
+        tracked.append(info["tracked_box"] is not None)
         observation, _, terminated, truncated, info = env.step(policy.act(observation, info))
         done = terminated or truncated
     return {
@@ -221,6 +224,7 @@ def run_episode(
         "P": [float(p) for p in env.P],
         "u": [int(x) for x in env.u],
         "actions": [int(a) for a in env.actions],
+        "tracked": tracked,
         "truncated": len(env.u) < env.config.budget,
     }
 

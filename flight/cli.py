@@ -97,6 +97,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=12, help="agent steps T")
     p.add_argument("--policy", default="orbit", help="agent|orbit|jumpN|random|histT|uncertainty")
     p.add_argument("--checkpoint", default=None, help="agent checkpoint")
+    from agent.idle import IdleConfig
+
+    p.add_argument(
+        "--stop-when-idle",
+        type=int,
+        default=None,
+        metavar="N",
+        help="end the orbit after N back-and-forth moves in a row with nothing tracked "
+        f"(0: fly every step; default {IdleConfig().moves} for --policy agent, 0 for others)",
+    )
     p.add_argument("--detector", default="fast", help="fast|naive|ssd300")
     p.add_argument("--eval-space", type=Path, default=None, help="exploration space for AP")
     p.add_argument("--out", type=Path, required=True, help="output directory")
@@ -107,6 +117,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
+    from agent.idle import IdleConfig
     from flight.mission import MissionConfig
     from flight.operator import OperatorConfig
 
@@ -134,6 +145,7 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
         operator=operator,
         eval_space=args.eval_space,
         mission_id=mission_id,
+        idle=None if args.stop_when_idle is None else IdleConfig(moves=args.stop_when_idle),
         **orbit_and_fence(args),
     )
     values.update(overrides)
@@ -230,6 +242,13 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             parser.error("--console without --sitl needs --mqtt (the broker to serve)")
     if args.console is not None and not 0 <= args.console <= 65535:
         parser.error(f"--console must be a port number, got {args.console}")
+    from agent.idle import IdleConfig
+
+    try:
+        if args.stop_when_idle is not None:
+            IdleConfig(moves=args.stop_when_idle)
+    except ValueError as exc:
+        parser.error(f"--stop-when-idle: {exc}")
     try:
         if args.sitl:
             summary = fly_sitl(args)

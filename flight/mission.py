@@ -33,6 +33,7 @@ from agent.env import (
     draw_state,
     observation,
 )
+from agent.idle import IdleConfig, IdleWatch
 from agent.orbit import OrbitConfig
 from flight import recording
 from flight.annotations import AnnotationLog
@@ -70,6 +71,12 @@ class MissionConfig:
     eval_space: Path | None = None
     """An exploration space (agent.coco) of this orbit: gives ground truth and AP to the log."""
     fence: Geofence = field(default_factory=Geofence)
+    idle: IdleConfig | None = None
+    """When the policy counts as idle (back-and-forth moves with nothing tracked), which ends
+    the orbit early: the drone returns and lands instead of spending battery on moves that
+    train nothing. None: ``IdleConfig()`` for the learned agent, whose end-of-episode pattern
+    this is, and never for other policies (the random baseline goes back and forth by chance
+    and asks again afterwards). ``IdleConfig(moves=0)`` flies every step."""
     link: LinkConfig = field(default_factory=LinkConfig)
     frame_timeout_s: float = 5.0
     mission_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
@@ -98,6 +105,10 @@ class Mission:
             raise ValueError("the oracle policy needs the simulator's future views: not in flight")
         self.policy = make_policy(config.policy, checkpoint=config.checkpoint)
         self.policy.reset(seed=0)
+        if config.idle is not None:
+            self.idle_config = config.idle
+        else:
+            self.idle_config = IdleConfig() if config.policy == "agent" else IdleConfig(moves=0)
         self.detector = make_detector(config.detector)
         self.detector.reset(seed=0)
         self.tracker = Tracker()
@@ -119,6 +130,9 @@ class Mission:
         self.safe_state = "not flown"
         self.interrupted = False
         self.completed_steps = 0
+        self.idle_at: int | None = None
+        """The step after which the policy was idle and the orbit ended; None: it never was."""
+        self._action = STAY
         self.rec: Any = None
         self.annotations: AnnotationLog | None = None
 
@@ -244,6 +258,7 @@ class Mission:
                 self.policy.act(self._state(frame.image, shown, step), self._info(step, False))
             )
         self.actions.append(ACTION_NAMES[action])
+        self._action = action
         trained_before = self.training_rounds
         if action == REQUEST:
             await self._ask(channel, step, frame)
@@ -305,11 +320,21 @@ class Mission:
         await self._evaluate()
         async with camera_source(cfg.camera) as cam:
             frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
+            idle = IdleWatch(self.idle_config)
             for step in range(cfg.steps):
                 if self.interrupted:  # the cancellation was swallowed on its way: end here
                     raise asyncio.CancelledError("Ctrl-C")
                 self._prev_view, self._prev_tracked = self.view, self.tracked
                 frame = await self._step(link, cam, channel, step, frame)
+                if idle.update(self._action, self._prev_tracked is not None):
+                    self.idle_at = step
+                    text = (
+                        f"idle: {self.idle_config.moves} back-and-forth moves with nothing "
+                        f"tracked; ending the orbit after step {step} of {cfg.steps}"
+                    )
+                    log.info(text)
+                    recording.log_event(self.rec, step, text)
+                    break
         self.safe_state = "mission complete"
         await link.return_and_land()
         self.safe_state = "returned and landed"
@@ -375,6 +400,7 @@ class Mission:
             "policy": self.config.policy,
             "steps": self.completed_steps,
             "steps_planned": self.config.steps,
+            "idle_at": self.idle_at,
             "actions": self.actions,
             "interactions": self.requests,
             "requests": self.requests,

@@ -10,20 +10,76 @@ observation, so this compares base models (and, with ``--set``, online-training 
 without training an agent on each. Pretraining
 variants come from ``curiosity pretrain --out FILE``; the weights shipped before the
 consistency loss are ``git show 58fd252:trainee/weights/centernet.pt``.
+
+``--prototype GAIN,OFFSET`` adds few-shot prototype matching to the detector: every labelled
+event stores the (L2-normalised) backbone features at the box centre of each of its copies,
+and detection adds ``GAIN * (s - OFFSET)`` to the heatmap logits, where ``s`` is each cell's
+largest cosine similarity to a stored prototype (the cross-view pretraining makes one object's
+features alike around the orbit). It is an experiment, not part of the trainee.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 from agent.cli import split_names
 from agent.env import OrbitEnv
 from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
 from agent.policies import make_policy
+from trainee.centernet import STRIDE, decode
+from trainee.detector import Detections, View
 from trainee.fast import CenterNetConfig, CenterNetDetector
+
+
+class PrototypeDetector(CenterNetDetector):
+    """The fast detector with its heatmap raised where cells resemble labelled subjects."""
+
+    def __init__(self, config: CenterNetConfig, gain: float, offset: float) -> None:
+        super().__init__(config)
+        self.gain, self.offset = gain, offset
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self.prototypes: dict[int, torch.Tensor] = {}
+
+    def training_round(self, view: View, box: np.ndarray | None) -> float:
+        loss = super().training_round(view, box)
+        events = self._replay.events()
+        if box is not None and isinstance(view, int | np.integer) and events:
+            event = events[-1]  # this round's, just added
+            h, w = event.inputs.shape[1:3]
+            cells = []
+            for c, rows in enumerate(event.boxes):
+                for x0, y0, x1, y1 in rows:
+                    ix = min(int((x0 + x1) / 2 / STRIDE), w - 1)
+                    iy = min(int((y0 + y1) / 2 / STRIDE), h - 1)
+                    cells.append(event.inputs[c, iy, ix])
+            if cells:
+                self.prototypes[int(view)] = torch.nn.functional.normalize(
+                    torch.stack(cells), dim=-1
+                )
+        return loss
+
+    def detect(
+        self, views: Sequence[View] | np.ndarray, threshold: float = 0.0
+    ) -> list[Detections]:
+        items = list(views)
+        if not items or not self.prototypes:
+            return super().detect(items, threshold)
+        with torch.inference_mode():
+            features = self._view_features(items)
+            heat, reg = self.head(features)
+            prototypes = torch.cat(list(self.prototypes.values()))
+            unit = torch.nn.functional.normalize(features, dim=-1)
+            similarity = (unit @ prototypes.T).amax(-1, keepdim=True)
+            heat = heat + self.gain * (similarity - self.offset)
+            decoded = decode(heat, reg, self.config.top_k, threshold)
+        return [Detections(b, s) for b, s in decoded]
 
 
 def parse_overrides(items: list[str]) -> dict[str, object]:
@@ -59,13 +115,19 @@ def main() -> None:
         metavar="FIELD=VALUE",
         help="CenterNetConfig fields to override, e.g. replay_keep=per_view replay_size=30",
     )
+    parser.add_argument("--prototype", default=None, metavar="GAIN,OFFSET")
     args = parser.parse_args()
     overrides = parse_overrides(args.set)
     torch.set_num_threads(1)
     config = EvalConfig(seed=args.seed, episodes=args.episodes, budget=args.budget)
     plan = plan_episodes(config)
     for weights in args.weights:
-        detector = CenterNetDetector(CenterNetConfig(weights=weights, **overrides))
+        centernet = CenterNetConfig(weights=weights, **overrides)
+        if args.prototype:
+            gain, offset = (float(v) for v in args.prototype.split(","))
+            detector: CenterNetDetector = PrototypeDetector(centernet, gain, offset)
+        else:
+            detector = CenterNetDetector(centernet)
         env = OrbitEnv(config.env_config(), detector=detector)
         for strategy in split_names(args.strategies):
             start = time.perf_counter()
@@ -74,7 +136,7 @@ def main() -> None:
             ]
             s = summarize(episodes, args.budget)
             print(
-                f"{weights} {' '.join(args.set)}  {strategy:16s}  "
+                f"{weights} {' '.join(args.set)} {args.prototype or ''}  {strategy:16s}  "
                 f"P_0 {s['P_0']:.3f}  P_T {s['P_T']:.3f}  sum_u {s['sum_u']:.2f}  "
                 f"ITB {s['itb']:.4f}  ({time.perf_counter() - start:.0f} s)",
                 flush=True,

@@ -22,6 +22,8 @@ from typing import Any
 import pytest
 import rerun as rr
 
+from agent.env import LEFT, RIGHT
+from agent.idle import IdleConfig
 from agent.orbit import OrbitConfig
 from curiosity_cli import build_parser, main
 from flight.broker import MosquittoBroker, start_broker
@@ -341,3 +343,51 @@ def test_hostile_replies_are_rejected_never_trained_on(tmp_path: Path) -> None:
     assert summary["accepted_replies"] == 1 and len(_answers(out)) == 1
     assert len(summary["rejected_replies"]) >= 5
     assert summary["safe_state"] == "returned and landed"
+
+
+class Dither:
+    """Left, right, left, right: the agent's end-of-episode pattern, with nothing tracked."""
+
+    name = "dither"
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        self.k = 0
+
+    def act(self, observation: Any, info: dict[str, Any]) -> int:
+        self.k += 1
+        assert info["tracked_box"] is None  # no ask, so never a track
+        return LEFT if self.k % 2 else RIGHT
+
+
+def test_an_idle_policy_ends_the_orbit_early_and_lands(tmp_path: Path) -> None:
+    out = tmp_path / "idle"
+    cfg = SitlProcessConfig(seed=3, clock_rate=8.0, space_out=out / "space")
+    with running_sitl(cfg) as sitl:
+        # the rule is on by default for the agent only; this flight names the agent's count
+        assert Mission(sitl_mission_config(_args(out), sitl.info)).idle_config.moves == 0
+        agent = sitl_mission_config(_args(out, "--policy", "agent"), sitl.info)
+        assert Mission(agent).idle_config == IdleConfig()
+        moves = IdleConfig().moves
+        args = _args(out, "--steps", "30", "--stop-when-idle", str(moves))
+        mission = Mission(sitl_mission_config(args, sitl.info))
+        mission.policy = Dither()
+        summary = asyncio.run(asyncio.wait_for(mission.run(), 90.0))
+    assert summary["idle_at"] == moves - 1 and summary["steps"] == moves
+    assert summary["actions"] == ["left", "right"] * (moves // 2)
+    assert summary["training_rounds"] == 0 and summary["faults"] == []
+    assert summary["safe_state"] == "returned and landed"
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    _check_orbit(summary)
+    assert _steps_per_entity(out / "flight.rrd")["/camera/image"] == list(range(moves))
+
+
+def test_a_stop_when_idle_count_of_one_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    with pytest.raises(SystemExit):
+        main(["fly", "--sitl", "--stop-when-idle", "1", "--out", str(tmp_path)])
+    assert "--stop-when-idle: moves must be 0 (never idle) or at least 2" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # refused before anything started

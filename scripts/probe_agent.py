@@ -1,0 +1,97 @@
+"""Acting-time variants of a trained agent, without retraining: a quick probe on validation seeds.
+
+    python scripts/probe_agent.py --episodes 30 --seed 500 [--n-obs 15-20 --decoys 2] \
+        [--checkpoints A.pt B.pt ...] [--ask-bias 0 0.03 0.1] [--tracker-thresh 0.3 0.2]
+
+Each variant runs on the same episodes (the evaluation harness's plan for ``--seed``) and prints
+P_T, sum u and ITB, averaged as ``curiosity evaluate`` averages them:
+
+* ``--ask-bias B``: B is added to the ask's Q value before the greedy choice, which moves the
+  agent along the trade-off between asking and AP (the paper's w_p fixes it in training);
+* ``--checkpoints`` with more than one file: an ensemble that acts on the mean of the networks'
+  Q values, each network keeping its own LSTM state;
+* ``--tracker-thresh T``: the tracker's failure threshold t_tr in the environment.
+
+All keep the no-repeat-ask rule of :class:`agent.agent_policy.AgentPolicy`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agent.agent_policy import AgentPolicy, Observation, observation_tensors
+from agent.dqn import LSTMState, QNetwork
+from agent.env import REQUEST, OrbitEnv
+from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
+from agent.policies import DEFAULT_AGENT
+from trainee.tracker import TrackerConfig
+
+
+class ProbePolicy(AgentPolicy):
+    """The agent acting on the mean Q of several networks, with a bias on the ask."""
+
+    def __init__(self, networks: list[QNetwork], ask_bias: float) -> None:
+        self.networks, self.ask_bias = networks, ask_bias
+        super().__init__(networks[0])
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._states: list[LSTMState | None] = [None] * len(self.networks)
+
+    def q_values(self, observation: Observation) -> np.ndarray:
+        image, position, elapsed = observation_tensors([observation])
+        qs = []
+        with torch.no_grad():
+            for i, network in enumerate(self.networks):
+                q, self._states[i] = network(image, position, self._states[i], elapsed)
+                qs.append(q[0, 0].numpy())
+        q = np.mean(qs, axis=0)
+        q[REQUEST] += self.ask_bias
+        return q
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoints", nargs="+", default=[str(DEFAULT_AGENT)])
+    parser.add_argument("--ask-bias", nargs="+", type=float, default=[0.0])
+    parser.add_argument("--tracker-thresh", nargs="+", type=float, default=[0.3])
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=500)
+    parser.add_argument("--budget", type=int, default=100)
+    parser.add_argument("--n-obs", default="10-15", help="obstacle range A-B")
+    parser.add_argument("--decoys", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    lo, hi = (int(v) for v in args.n_obs.split("-"))
+    config = EvalConfig(
+        seed=args.seed,
+        episodes=args.episodes,
+        budget=args.budget,
+        n_obs=(lo, hi),
+        decoys=args.decoys,
+    )
+    plan = plan_episodes(config)
+    networks = [AgentPolicy.from_checkpoint(c).network for c in args.checkpoints]
+    names = "+".join(Path(c).stem for c in args.checkpoints)
+    for thresh in args.tracker_thresh:
+        env = OrbitEnv(replace(config.env_config(), tracker=TrackerConfig(detect_thresh=thresh)))
+        for bias in args.ask_bias:
+            start = time.perf_counter()
+            policy = ProbePolicy(networks, bias)
+            s = summarize([run_episode("agent", env, policy, item) for item in plan], args.budget)
+            seconds = time.perf_counter() - start
+            print(
+                f"{names}  t_tr {thresh}  ask bias {bias:+.2f}  P_T {s['P_T']:.3f}  "
+                f"sum_u {s['sum_u']:.2f}  ITB {s['itb']:.4f}  ({seconds:.0f} s)",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
