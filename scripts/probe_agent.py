@@ -30,6 +30,7 @@ from agent.dqn import LSTMState, QNetwork
 from agent.env import REQUEST, OrbitEnv
 from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
 from agent.policies import DEFAULT_AGENT
+from sitl.cli import parse_range
 from trainee.tracker import TrackerConfig
 
 
@@ -64,16 +65,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=500)
     parser.add_argument("--budget", type=int, default=100)
-    parser.add_argument("--n-obs", default="10-15", help="obstacle range A-B")
+    parser.add_argument("--n-obs", type=parse_range, default=(10, 15), metavar="N|A-B")
     parser.add_argument("--decoys", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    lo, hi = (int(v) for v in args.n_obs.split("-"))
     config = EvalConfig(
         seed=args.seed,
         episodes=args.episodes,
         budget=args.budget,
-        n_obs=(lo, hi),
+        n_obs=args.n_obs,
         decoys=args.decoys,
     )
     plan = plan_episodes(config)

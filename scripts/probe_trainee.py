@@ -31,7 +31,7 @@ from agent.cli import split_names
 from agent.env import OrbitEnv
 from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
 from agent.policies import make_policy
-from trainee.centernet import STRIDE, decode
+from trainee.centernet import centre_cell, decode
 from trainee.detector import Detections, View
 from trainee.fast import CenterNetConfig, CenterNetDetector
 
@@ -52,12 +52,11 @@ class PrototypeDetector(CenterNetDetector):
         events = self._replay.events()
         if box is not None and isinstance(view, int | np.integer) and events:
             event = events[-1]  # this round's, just added
-            h, w = event.inputs.shape[1:3]
+            grid = tuple(event.inputs.shape[1:3])
             cells = []
             for c, rows in enumerate(event.boxes):
-                for x0, y0, x1, y1 in rows:
-                    ix = min(int((x0 + x1) / 2 / STRIDE), w - 1)
-                    iy = min(int((y0 + y1) / 2 / STRIDE), h - 1)
+                for box in rows:
+                    ix, iy = centre_cell(box, grid)
                     cells.append(event.inputs[c, iy, ix])
             if cells:
                 self.prototypes[int(view)] = torch.nn.functional.normalize(

@@ -89,6 +89,16 @@ def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
 
 
+def centre_cell(box: np.ndarray, grid: tuple[int, int]) -> tuple[int, int]:
+    """(column, row) of the feature cell holding the centre of ``box`` (x0, y0, x1, y1 in input
+    pixels) on a (h, w) grid: where :func:`make_targets` puts the object's peak, and so where
+    anything else tied to an object (auxiliary targets, its features) must be read."""
+    h, w = grid
+    ix = min(int((box[0] + box[2]) / 2 / STRIDE), w - 1)
+    iy = min(int((box[1] + box[3]) / 2 / STRIDE), h - 1)
+    return ix, iy
+
+
 def make_targets(
     boxes: list[np.ndarray], grid: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -107,7 +117,7 @@ def make_targets(
         for x0, y0, x1, y1 in np.asarray(objs, dtype=np.float64).reshape(-1, 4):
             cx, cy = (x0 + x1) / 2 / STRIDE, (y0 + y1) / 2 / STRIDE
             bw, bh = max(x1 - x0, 1.0) / STRIDE, max(y1 - y0, 1.0) / STRIDE
-            ix, iy = min(int(cx), w - 1), min(int(cy), h - 1)
+            ix, iy = centre_cell((x0, y0, x1, y1), grid)
             sx, sy = max(bw / 6, 0.4), max(bh / 6, 0.4)
             bump = np.exp(-((xs - ix) ** 2) / (2 * sx * sx) - ((ys - iy) ** 2) / (2 * sy * sy))
             np.maximum(heat[b, :, :, 0], bump, out=heat[b, :, :, 0])

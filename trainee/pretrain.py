@@ -35,6 +35,7 @@ from trainee.centernet import (
     Backbone,
     Head,
     box_loss,
+    centre_cell,
     channels_last,
     focal_loss,
     make_targets,
@@ -116,8 +117,7 @@ def _centre_targets(
         for box, val in zip(
             objs.reshape(-1, 4), np.asarray(vals).reshape(len(objs), -1), strict=True
         ):
-            ix = min(int((box[0] + box[2]) / 2 / STRIDE), w - 1)
-            iy = min(int((box[1] + box[3]) / 2 / STRIDE), h - 1)
+            ix, iy = centre_cell(box, grid)
             target[b, iy, ix] = val
             mask[b, iy, ix, 0] = 1.0
     return torch.from_numpy(target), torch.from_numpy(mask)
