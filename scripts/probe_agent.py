@@ -10,7 +10,9 @@ P_T, sum u and ITB, averaged as ``curiosity evaluate`` averages them:
   agent along the trade-off between asking and AP (the paper's w_p fixes it in training);
 * ``--checkpoints`` with more than one file: an ensemble that acts on the mean of the networks'
   Q values, each network keeping its own LSTM state;
-* ``--tracker-thresh T``: the tracker's failure threshold t_tr in the environment.
+* ``--tracker-thresh T``: the tracker's failure threshold t_tr in the environment;
+* ``--set FIELD=VALUE ...``: trainee settings (``CenterNetConfig`` fields), as in
+  ``scripts/probe_trainee.py``.
 
 All keep the no-repeat-ask rule of :class:`agent.agent_policy.AgentPolicy`.
 """
@@ -24,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from probe_trainee import parse_overrides  # scripts/ is on the path of a script run
 
 from agent.agent_policy import AgentPolicy, Observation, observation_tensors
 from agent.dqn import LSTMState, QNetwork
@@ -31,6 +34,7 @@ from agent.env import REQUEST, OrbitEnv
 from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
 from agent.policies import DEFAULT_AGENT
 from sitl.cli import parse_range
+from trainee.fast import CenterNetConfig, CenterNetDetector
 from trainee.tracker import TrackerConfig
 
 
@@ -62,6 +66,7 @@ def main() -> None:
     parser.add_argument("--checkpoints", nargs="+", default=[str(DEFAULT_AGENT)])
     parser.add_argument("--ask-bias", nargs="+", type=float, default=[0.0])
     parser.add_argument("--tracker-thresh", nargs="+", type=float, default=[0.3])
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=500)
     parser.add_argument("--budget", type=int, default=100)
@@ -79,18 +84,21 @@ def main() -> None:
     plan = plan_episodes(config)
     networks = [AgentPolicy.from_checkpoint(c).network for c in args.checkpoints]
     names = "+".join(Path(c).stem for c in args.checkpoints)
-    for thresh in args.tracker_thresh:
-        env = OrbitEnv(replace(config.env_config(), tracker=TrackerConfig(detect_thresh=thresh)))
-        for bias in args.ask_bias:
-            start = time.perf_counter()
-            policy = ProbePolicy(networks, bias)
-            s = summarize([run_episode("agent", env, policy, item) for item in plan], args.budget)
-            seconds = time.perf_counter() - start
-            print(
-                f"{names}  t_tr {thresh}  ask bias {bias:+.2f}  P_T {s['P_T']:.3f}  "
-                f"sum_u {s['sum_u']:.2f}  ITB {s['itb']:.4f}  ({seconds:.0f} s)",
-                flush=True,
-            )
+    centernet = CenterNetConfig(**parse_overrides(args.set))
+    for thresh, bias in [(t, b) for t in args.tracker_thresh for b in args.ask_bias]:
+        env = OrbitEnv(
+            replace(config.env_config(), tracker=TrackerConfig(detect_thresh=thresh)),
+            detector=CenterNetDetector(centernet),
+        )
+        start = time.perf_counter()
+        policy = ProbePolicy(networks, bias)
+        s = summarize([run_episode("agent", env, policy, item) for item in plan], args.budget)
+        seconds = time.perf_counter() - start
+        print(
+            f"{names}  {' '.join(args.set)}  t_tr {thresh}  ask bias {bias:+.2f}  "
+            f"P_T {s['P_T']:.3f}  sum_u {s['sum_u']:.2f}  ITB {s['itb']:.4f}  ({seconds:.0f} s)",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from agent.cli import split_names
 from agent.env import OrbitEnv
 from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
 from agent.policies import make_policy
+from sitl.cli import parse_range
 from trainee.centernet import centre_cell, decode
 from trainee.detector import Detections, View
 from trainee.fast import CenterNetConfig, CenterNetDetector
@@ -107,6 +108,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=500)
     parser.add_argument("--budget", type=int, default=100)
+    parser.add_argument("--n-obs", type=parse_range, default=(10, 15), metavar="N|A-B")
+    parser.add_argument("--decoys", type=int, default=0)
     parser.add_argument(
         "--set",
         nargs="*",
@@ -118,7 +121,13 @@ def main() -> None:
     args = parser.parse_args()
     overrides = parse_overrides(args.set)
     torch.set_num_threads(1)
-    config = EvalConfig(seed=args.seed, episodes=args.episodes, budget=args.budget)
+    config = EvalConfig(
+        seed=args.seed,
+        episodes=args.episodes,
+        budget=args.budget,
+        n_obs=args.n_obs,
+        decoys=args.decoys,
+    )
     plan = plan_episodes(config)
     for weights in args.weights:
         centernet = CenterNetConfig(weights=weights, **overrides)

@@ -6,7 +6,7 @@ import torch
 
 from sitl.scene import render_orbit, render_space
 from sitl.world import SceneConfig
-from trainee.boxes import BoxError
+from trainee.boxes import BoxError, iou_matrix
 from trainee.detector import Detector
 from trainee.fast import CenterNetConfig, CenterNetDetector, _Event, _Replay
 from trainee.metrics import average_precision
@@ -123,6 +123,85 @@ def test_per_view_replay_keeps_the_labels_through_many_rounds_elsewhere(spaces) 
             final[keep].append(ap(det, space))
     assert min(final["per_view"]) > 0.8, final
     assert np.mean(final["per_view"]) > np.mean(final["recent"]) + 0.3, final
+
+
+def box_branch(det: CenterNetDetector) -> list[torch.Tensor]:
+    """The head's box-size parameters: the box half of the hidden layer and the box layer."""
+    hidden, half = det.head.hidden, det.head.hidden.out_features // 2
+    return [
+        t.detach().clone()
+        for t in (hidden.weight[half:], hidden.bias[half:], det.head.box.weight, det.head.box.bias)
+    ]
+
+
+def heat_branch(det: CenterNetDetector) -> list[torch.Tensor]:
+    hidden, half = det.head.hidden, det.head.hidden.out_features // 2
+    return [
+        t.detach().clone()
+        for t in (
+            hidden.weight[:half],
+            hidden.bias[:half],
+            det.head.heatmap.weight,
+            det.head.heatmap.bias,
+        )
+    ]
+
+
+def test_box_lr_scales_only_the_box_branch_step(spaces) -> None:
+    """One Adam step from the same state: the heatmap branch moves the same whatever box_lr
+    is, and the box branch moves box_lr times as far (0: the pretrained size regression)."""
+    space, moved = spaces[0], {}
+    for scale in (1.0, 0.5, 0.0):
+        det = CenterNetDetector(CenterNetConfig(box_lr=scale, steps_per_round=1))
+        det.reset(3)
+        det.prepare(space.views)
+        box0, heat0 = box_branch(det), heat_branch(det)
+        det.training_round(4, space.box(4))
+        moved[scale] = (
+            [a - b for a, b in zip(box_branch(det), box0, strict=True)],
+            [a - b for a, b in zip(heat_branch(det), heat0, strict=True)],
+        )
+    full_box, full_heat = moved[1.0]
+    assert max(float(d.abs().max()) for d in full_box) > 1e-4
+    for scale in (0.5, 0.0):
+        box, heat = moved[scale]
+        for d, ref in zip(heat, full_heat, strict=True):
+            torch.testing.assert_close(d, ref)
+        for d, ref in zip(box, full_box, strict=True):
+            torch.testing.assert_close(d, scale * ref, atol=1e-6, rtol=1e-4)
+
+
+def subject_iou(det: CenterNetDetector, space, views) -> float:
+    """Mean IoU with the subject's box of the best detection centred on it, over ``views``
+    where the subject is visible and some detection is centred on it: how well boxes fit."""
+    fits = []
+    for v, d in zip(views, det.detect(list(views)), strict=True):
+        g = space.box(v)
+        if g is None or not len(d.boxes):
+            continue
+        c = (d.boxes[:, :2] + d.boxes[:, 2:]) / 2
+        on = (c[:, 0] > g[0]) & (c[:, 0] < g[2]) & (c[:, 1] > g[1]) & (c[:, 1] < g[3])
+        if on.any():
+            fits.append(float(iou_matrix(d.boxes[on], g[None]).max()))
+    return float(np.mean(fits))
+
+
+def test_sizes_learnt_from_one_view_fit_the_other_views_worse(spaces) -> None:
+    """One labelled view and 60 rounds on it (the sparse labelling the agent is for): a box
+    branch trained on those rounds fits that view's size, and on the other 29 views its
+    boxes on the subject overlap the truth less than the pretrained size regression's."""
+    fit = {}
+    for scale in (1.0, 0.0):
+        det = CenterNetDetector(CenterNetConfig(box_lr=scale))
+        fit[scale] = []
+        for seed, space in zip(SEEDS, spaces, strict=True):
+            det.reset(seed)
+            det.prepare(space.views)
+            view = next(v for v in range(30) if space.box(v) is not None)
+            for _ in range(60):
+                det.training_round(view, space.box(view))
+            fit[scale].append(subject_iou(det, space, [v for v in range(30) if v != view]))
+    assert np.mean(fit[0.0]) > np.mean(fit[1.0]) + 0.03, fit
 
 
 def test_replay_keeps_the_latest_event_of_each_recent_view() -> None:
@@ -249,6 +328,8 @@ def test_bad_weights_files_are_named(tmp_path) -> None:
         ("replay_size", -1, "replay_size"),
         ("lr", 0.0, "lr"),
         ("copies", 0, "copies"),
+        ("box_lr", -0.1, "box_lr"),
+        ("box_lr", 1.5, "box_lr"),
     ],
 )
 def test_bad_configs_are_refused_by_name(field, value, named) -> None:

@@ -42,6 +42,7 @@ from trainee.augment import (
 )
 from trainee.boxes import validate_box
 from trainee.centernet import (
+    HEAD_HIDDEN,
     STRIDE,
     Backbone,
     Head,
@@ -68,14 +69,21 @@ class CenterNetConfig:
     (the naive reference: the whole network trained on images, nothing cached)."""
     weights: str = "builtin"
     """"builtin" (the pretrained weights shipped with the package), "random", or a file path."""
-    copies: int = 2
-    """Images per training event: the view itself plus ``copies - 1`` augmented copies. (On
-    five scenes and 100 orbit rounds, 2, 3 and 4 copies reach the same AP after 30 rounds,
-    0.82, and 0.92-0.94 after 100; each copy adds a third to ``prepare``.)"""
+    copies: int = 4
+    """Images per training event: the view itself plus ``copies - 1`` augmented copies. A
+    strategy that labels one view and trains on it 99 times sees only these images of it, so
+    sparse labelling gains most: on 30 validation episodes 4 copies against 2 raise P_100 of
+    ``ask1stay99gap0`` by 0.02 and orbit's by 0.01. Each copy adds a third to ``prepare``."""
     steps_per_round: int = 2
     """Gradient steps per training round."""
     lr: float = 2e-3
     """Adam learning rate of online training."""
+    box_lr: float = 0.0
+    """Learning rate of the head's box-size branch, as a fraction of ``lr``; 0 keeps the
+    pretrained size regression. Learnt from one or two labelled views, box sizes fit those
+    views and come out too small or too large where the subject turns: most of the AP that
+    sparse labelling lost came from boxes on the subject with an IoU of 0.3-0.5. The
+    pretrained regression sizes whatever object a peak is on, from every side."""
     replay_size: int = 30
     """Earlier views (``per_view``) or events (``recent``) remembered for replay."""
     replay_keep: str = "per_view"
@@ -96,6 +104,8 @@ class CenterNetConfig:
             raise ValueError("copies, steps_per_round and top_k must be >= 1")
         if not self.lr > 0.0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.box_lr <= 1.0:
+            raise ValueError(f"box_lr must be in [0, 1], got {self.box_lr}")
         if self.replay_size < 0 or self.replay_per_round < 0:
             raise ValueError("replay_size and replay_per_round must be >= 0")
         if self.replay_keep not in ("recent", "per_view"):
@@ -290,8 +300,22 @@ class CenterNetDetector:
                 self._optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 losses.append(float(loss.detach()))
-            self._optimizer.step()
+            self._step()
         return float(np.mean(losses))
+
+    def _step(self) -> None:
+        """One Adam step, with the box branch's share of it scaled by ``box_lr``."""
+        scale = self.config.box_lr
+        if scale == 1.0:
+            self._optimizer.step()
+            return
+        hidden, out = self.head.hidden, self.head.box
+        box = [hidden.weight.detach()[HEAD_HIDDEN:], hidden.bias.detach()[HEAD_HIDDEN:]]
+        box += [out.weight.detach(), out.bias.detach()]
+        before = [p.clone() for p in box]
+        self._optimizer.step()
+        for p, old in zip(box, before, strict=True):
+            p.lerp_(old, 1.0 - scale)
 
     def detect(
         self, views: Sequence[View] | np.ndarray, threshold: float = 0.0
