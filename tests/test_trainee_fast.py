@@ -147,28 +147,27 @@ def heat_branch(det: CenterNetDetector) -> list[torch.Tensor]:
     ]
 
 
-def test_box_lr_scales_only_the_box_branch_step(spaces) -> None:
-    """One Adam step from the same state: the heatmap branch moves the same whatever box_lr
-    is, and the box branch moves box_lr times as far (0: the pretrained size regression)."""
-    space, moved = spaces[0], {}
-    for scale in (1.0, 0.5, 0.0):
-        det = CenterNetDetector(CenterNetConfig(box_lr=scale, steps_per_round=1))
-        det.reset(3)
-        det.prepare(space.views)
-        box0, heat0 = box_branch(det), heat_branch(det)
-        det.training_round(4, space.box(4))
-        moved[scale] = (
-            [a - b for a, b in zip(box_branch(det), box0, strict=True)],
-            [a - b for a, b in zip(heat_branch(det), heat0, strict=True)],
-        )
-    full_box, full_heat = moved[1.0]
-    assert max(float(d.abs().max()) for d in full_box) > 1e-4
-    for scale in (0.5, 0.0):
-        box, heat = moved[scale]
-        for d, ref in zip(heat, full_heat, strict=True):
-            torch.testing.assert_close(d, ref)
-        for d, ref in zip(box, full_box, strict=True):
-            torch.testing.assert_close(d, scale * ref, atol=1e-6, rtol=1e-4)
+def test_box_branch_waits_for_enough_views_with_boxes(spaces) -> None:
+    """The heatmap branch learns from the first label; the box branch keeps the pretrained
+    weights until the replay holds boxes on ``box_views`` views ("not visible" answers do not
+    count), then learns too."""
+    space = spaces[0]
+    visible = [v for v in range(30) if space.box(v) is not None]
+    hidden = next(v for v in range(30) if space.box(v) is None)
+    det = CenterNetDetector(CenterNetConfig(box_views=3))
+    det.reset(3)
+    det.prepare(space.views)
+    box0, heat0 = box_branch(det), heat_branch(det)
+
+    def moved(now: list[torch.Tensor], then: list[torch.Tensor]) -> float:
+        return max(float((a - b).abs().max()) for a, b in zip(now, then, strict=True))
+
+    for v in (visible[0], hidden, visible[1], visible[1]):
+        det.training_round(v, space.box(v))
+        assert moved(box_branch(det), box0) == 0.0
+    assert moved(heat_branch(det), heat0) > 1e-3
+    det.training_round(visible[2], space.box(visible[2]))
+    assert moved(box_branch(det), box0) > 1e-4
 
 
 def subject_iou(det: CenterNetDetector, space, views) -> float:
@@ -191,17 +190,35 @@ def test_sizes_learnt_from_one_view_fit_the_other_views_worse(spaces) -> None:
     branch trained on those rounds fits that view's size, and on the other 29 views its
     boxes on the subject overlap the truth less than the pretrained size regression's."""
     fit = {}
-    for scale in (1.0, 0.0):
-        det = CenterNetDetector(CenterNetConfig(box_lr=scale))
-        fit[scale] = []
+    for needed in (0, CenterNetConfig().box_views):
+        det = CenterNetDetector(CenterNetConfig(box_views=needed))
+        fit[needed] = []
         for seed, space in zip(SEEDS, spaces, strict=True):
             det.reset(seed)
             det.prepare(space.views)
             view = next(v for v in range(30) if space.box(v) is not None)
             for _ in range(60):
                 det.training_round(view, space.box(view))
-            fit[scale].append(subject_iou(det, space, [v for v in range(30) if v != view]))
-    assert np.mean(fit[0.0]) > np.mean(fit[1.0]) + 0.03, fit
+            fit[needed].append(subject_iou(det, space, [v for v in range(30) if v != view]))
+    assert np.mean(fit[CenterNetConfig().box_views]) > np.mean(fit[0]) + 0.03, fit
+
+
+def test_sizes_learnt_from_labels_all_round_fit_better(spaces) -> None:
+    """Two laps of labels (orbit's labelling): once enough views have boxes the box branch
+    learns, and its boxes fit the subject better than the pretrained regression kept
+    throughout (``box_views`` above the number of views)."""
+    fit = {}
+    for needed in (CenterNetConfig().box_views, 31):
+        det = CenterNetDetector(CenterNetConfig(box_views=needed))
+        fit[needed] = []
+        for seed, space in zip(SEEDS, spaces, strict=True):
+            det.reset(seed)
+            det.prepare(space.views)
+            train_orbit(det, space, 60)
+            fit[needed].append(subject_iou(det, space, range(30)))
+    learnt, kept = fit[CenterNetConfig().box_views], fit[31]
+    assert all(a > b for a, b in zip(learnt, kept, strict=True)), fit
+    assert np.mean(learnt) > np.mean(kept) + 0.01, fit
 
 
 def test_replay_keeps_the_latest_event_of_each_recent_view() -> None:
@@ -328,8 +345,7 @@ def test_bad_weights_files_are_named(tmp_path) -> None:
         ("replay_size", -1, "replay_size"),
         ("lr", 0.0, "lr"),
         ("copies", 0, "copies"),
-        ("box_lr", -0.1, "box_lr"),
-        ("box_lr", 1.5, "box_lr"),
+        ("box_views", -1, "box_views"),
     ],
 )
 def test_bad_configs_are_refused_by_name(field, value, named) -> None:

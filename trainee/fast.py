@@ -78,12 +78,13 @@ class CenterNetConfig:
     """Gradient steps per training round."""
     lr: float = 2e-3
     """Adam learning rate of online training."""
-    box_lr: float = 0.0
-    """Learning rate of the head's box-size branch, as a fraction of ``lr``; 0 keeps the
-    pretrained size regression. Learnt from one or two labelled views, box sizes fit those
-    views and come out too small or too large where the subject turns: most of the AP that
-    sparse labelling lost came from boxes on the subject with an IoU of 0.3-0.5. The
-    pretrained regression sizes whatever object a peak is on, from every side."""
+    box_views: int = 10
+    """Views with a box that the replay must hold before online rounds train the head's
+    box-size branch; until then it keeps the pretrained size regression (0: train it from the
+    first label). Sizes learnt from one or two labelled views fit those views and come out too
+    small or too large where the subject turns: most of the AP that sparse labelling lost came
+    from boxes on the subject with an IoU of 0.3-0.5. From labels all round the orbit, learnt
+    sizes beat the pretrained ones, which size whatever object a peak is on."""
     replay_size: int = 30
     """Earlier views (``per_view``) or events (``recent``) remembered for replay."""
     replay_keep: str = "per_view"
@@ -104,8 +105,8 @@ class CenterNetConfig:
             raise ValueError("copies, steps_per_round and top_k must be >= 1")
         if not self.lr > 0.0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not 0.0 <= self.box_lr <= 1.0:
-            raise ValueError(f"box_lr must be in [0, 1], got {self.box_lr}")
+        if self.box_views < 0:
+            raise ValueError(f"box_views must be >= 0, got {self.box_views}")
         if self.replay_size < 0 or self.replay_per_round < 0:
             raise ValueError("replay_size and replay_per_round must be >= 0")
         if self.replay_keep not in ("recent", "per_view"):
@@ -147,6 +148,10 @@ class _Replay:
 
     def events(self) -> list[_Event]:
         return list(self._events.values())
+
+    def boxed_views(self) -> int:
+        """Remembered events whose label is a box (on their first copy, the view itself)."""
+        return sum(1 for e in self._events.values() if len(e.boxes[0]))
 
     def copy(self) -> _Replay:
         other = _Replay(self.size, self.per_view)
@@ -304,9 +309,8 @@ class CenterNetDetector:
         return float(np.mean(losses))
 
     def _step(self) -> None:
-        """One Adam step, with the box branch's share of it scaled by ``box_lr``."""
-        scale = self.config.box_lr
-        if scale == 1.0:
+        """One Adam step; the box branch keeps its weights until enough views have boxes."""
+        if self._replay.boxed_views() >= self.config.box_views:
             self._optimizer.step()
             return
         hidden, out = self.head.hidden, self.head.box
@@ -315,7 +319,7 @@ class CenterNetDetector:
         before = [p.clone() for p in box]
         self._optimizer.step()
         for p, old in zip(box, before, strict=True):
-            p.lerp_(old, 1.0 - scale)
+            p.copy_(old)
 
     def detect(
         self, views: Sequence[View] | np.ndarray, threshold: float = 0.0
