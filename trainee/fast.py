@@ -81,10 +81,10 @@ class CenterNetConfig:
     box_views: int = 10
     """Views with a box that the replay must hold before online rounds train the head's
     box-size branch; until then it keeps the pretrained size regression (0: train it from the
-    first label). Sizes learnt from one or two labelled views fit those views and come out too
-    small or too large where the subject turns: most of the AP that sparse labelling lost came
-    from boxes on the subject with an IoU of 0.3-0.5. From labels all round the orbit, learnt
-    sizes beat the pretrained ones, which size whatever object a peak is on."""
+    first label). Sizes learnt from one labelled view fit that view and come out wrong where
+    the subject turns: with one label, most views the trainee missed had a detection on the
+    subject at an IoU of 0.3-0.5. The pretrained regression sizes whatever object a peak is
+    on; from labels all round the orbit, learnt sizes beat it."""
     replay_size: int = 30
     """Earlier views (``per_view``) or events (``recent``) remembered for replay."""
     replay_keep: str = "per_view"
