@@ -26,14 +26,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from probe_trainee import parse_overrides  # scripts/ is on the path of a script run
+from probe_trainee import (  # scripts/ is on the path of a script run
+    add_episode_args,
+    episode_config,
+    parse_overrides,
+)
 
 from agent.agent_policy import AgentPolicy, Observation, observation_tensors
 from agent.dqn import LSTMState, QNetwork
 from agent.env import REQUEST, OrbitEnv
-from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
+from agent.evaluate import plan_episodes, run_episode, summarize
 from agent.policies import DEFAULT_AGENT
-from sitl.cli import parse_range
 from trainee.fast import CenterNetConfig, CenterNetDetector
 from trainee.tracker import TrackerConfig
 
@@ -67,20 +70,10 @@ def main() -> None:
     parser.add_argument("--ask-bias", nargs="+", type=float, default=[0.0])
     parser.add_argument("--tracker-thresh", nargs="+", type=float, default=[0.3])
     parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
-    parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--seed", type=int, default=500)
-    parser.add_argument("--budget", type=int, default=100)
-    parser.add_argument("--n-obs", type=parse_range, default=(10, 15), metavar="N|A-B")
-    parser.add_argument("--decoys", type=int, default=0)
+    add_episode_args(parser)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    config = EvalConfig(
-        seed=args.seed,
-        episodes=args.episodes,
-        budget=args.budget,
-        n_obs=args.n_obs,
-        decoys=args.decoys,
-    )
+    config = episode_config(args)
     plan = plan_episodes(config)
     networks = [AgentPolicy.from_checkpoint(c).network for c in args.checkpoints]
     names = "+".join(Path(c).stem for c in args.checkpoints)

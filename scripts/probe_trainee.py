@@ -101,15 +101,30 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--weights", nargs="+", default=["builtin"], help="files, or builtin")
-    parser.add_argument("--strategies", default="ask1stay99gap0,ask2stay50gap10,jump10,orbit")
+def add_episode_args(parser: argparse.ArgumentParser) -> None:
+    """The validation episodes a probe runs on: the evaluation harness's plan for ``--seed``."""
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=500)
     parser.add_argument("--budget", type=int, default=100)
     parser.add_argument("--n-obs", type=parse_range, default=(10, 15), metavar="N|A-B")
     parser.add_argument("--decoys", type=int, default=0)
+
+
+def episode_config(args: argparse.Namespace) -> EvalConfig:
+    return EvalConfig(
+        seed=args.seed,
+        episodes=args.episodes,
+        budget=args.budget,
+        n_obs=args.n_obs,
+        decoys=args.decoys,
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--weights", nargs="+", default=["builtin"], help="files, or builtin")
+    parser.add_argument("--strategies", default="ask1stay99gap0,ask2stay50gap10,jump10,orbit")
+    add_episode_args(parser)
     parser.add_argument(
         "--set",
         nargs="*",
@@ -121,13 +136,7 @@ def main() -> None:
     args = parser.parse_args()
     overrides = parse_overrides(args.set)
     torch.set_num_threads(1)
-    config = EvalConfig(
-        seed=args.seed,
-        episodes=args.episodes,
-        budget=args.budget,
-        n_obs=args.n_obs,
-        decoys=args.decoys,
-    )
+    config = episode_config(args)
     plan = plan_episodes(config)
     for weights in args.weights:
         centernet = CenterNetConfig(weights=weights, **overrides)
