@@ -125,25 +125,14 @@ def test_per_view_replay_keeps_the_labels_through_many_rounds_elsewhere(spaces) 
     assert np.mean(final["per_view"]) > np.mean(final["recent"]) + 0.3, final
 
 
-def box_branch(det: CenterNetDetector) -> list[torch.Tensor]:
-    """The head's box-size parameters: the box half of the hidden layer and the box layer."""
+def branch(det: CenterNetDetector, box: bool) -> list[torch.Tensor]:
+    """A copy of one branch of the head: the box-size one (its half of the hidden layer and
+    the box layer) or the heatmap one."""
     hidden, half = det.head.hidden, det.head.hidden.out_features // 2
+    rows = slice(half, None) if box else slice(None, half)
+    out = det.head.box if box else det.head.heatmap
     return [
-        t.detach().clone()
-        for t in (hidden.weight[half:], hidden.bias[half:], det.head.box.weight, det.head.box.bias)
-    ]
-
-
-def heat_branch(det: CenterNetDetector) -> list[torch.Tensor]:
-    hidden, half = det.head.hidden, det.head.hidden.out_features // 2
-    return [
-        t.detach().clone()
-        for t in (
-            hidden.weight[:half],
-            hidden.bias[:half],
-            det.head.heatmap.weight,
-            det.head.heatmap.bias,
-        )
+        t.detach().clone() for t in (hidden.weight[rows], hidden.bias[rows], out.weight, out.bias)
     ]
 
 
@@ -157,17 +146,17 @@ def test_box_branch_waits_for_enough_views_with_boxes(spaces) -> None:
     det = CenterNetDetector(CenterNetConfig(box_views=3))
     det.reset(3)
     det.prepare(space.views)
-    box0, heat0 = box_branch(det), heat_branch(det)
+    box0, heat0 = branch(det, box=True), branch(det, box=False)
 
     def moved(now: list[torch.Tensor], then: list[torch.Tensor]) -> float:
         return max(float((a - b).abs().max()) for a, b in zip(now, then, strict=True))
 
     for v in (visible[0], hidden, visible[1], visible[1]):
         det.training_round(v, space.box(v))
-        assert moved(box_branch(det), box0) == 0.0
-    assert moved(heat_branch(det), heat0) > 1e-3
+        assert moved(branch(det, box=True), box0) == 0.0
+    assert moved(branch(det, box=False), heat0) > 1e-3
     det.training_round(visible[2], space.box(visible[2]))
-    assert moved(box_branch(det), box0) > 1e-4
+    assert moved(branch(det, box=True), box0) > 1e-4
 
 
 def subject_iou(det: CenterNetDetector, space, views) -> float:

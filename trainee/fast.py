@@ -72,8 +72,9 @@ class CenterNetConfig:
     copies: int = 4
     """Images per training event: the view itself plus ``copies - 1`` augmented copies. A
     strategy that labels one view and trains on it 99 times sees only these images of it, so
-    sparse labelling gains most: on 30 validation episodes 4 copies against 2 raise P_100 of
-    ``ask1stay99gap0`` by 0.02 and orbit's by 0.01. Each copy adds a third to ``prepare``."""
+    sparse labelling gains most: on 30 validation episodes (sizes always learnt) 4 copies
+    against 2 raise P_100 of ``ask1stay99gap0`` by 0.02 and orbit's by 0.01. Each copy is one
+    more backbone pass over the views in ``prepare`` (2 copies 0.10 s, 4 copies 0.22 s)."""
     steps_per_round: int = 2
     """Gradient steps per training round."""
     lr: float = 2e-3
