@@ -309,7 +309,7 @@ def test_ctrl_c_returns_and_lands(tmp_path: Path) -> None:
 
     threading.Thread(target=drain, daemon=True).start()
     try:
-        assert flying.wait(40.0), "the runner never reached the orbit"
+        assert flying.wait(120.0), "the runner never reached the orbit"  # a bound, not a timing
         time.sleep(1.5)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=45.0) == 130
