@@ -126,14 +126,8 @@ def test_per_view_replay_keeps_the_labels_through_many_rounds_elsewhere(spaces) 
 
 
 def branch(det: CenterNetDetector, box: bool) -> list[torch.Tensor]:
-    """A copy of one branch of the head: the box-size one (its half of the hidden layer and
-    the box layer) or the heatmap one."""
-    hidden, half = det.head.hidden, det.head.hidden.out_features // 2
-    rows = slice(half, None) if box else slice(None, half)
-    out = det.head.box if box else det.head.heatmap
-    return [
-        t.detach().clone() for t in (hidden.weight[rows], hidden.bias[rows], out.weight, out.bias)
-    ]
+    """A copy of one branch of the head (the box-size one, or the heatmap's)."""
+    return [t.clone() for t in det.head.branch(box)]
 
 
 def test_box_branch_waits_for_enough_views_with_boxes(spaces) -> None:

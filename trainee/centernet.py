@@ -75,6 +75,20 @@ class Head(nn.Module):
         h = torch.relu(self.hidden(f))
         return self.heatmap(h[..., :HEAD_HIDDEN]), self.box(h[..., HEAD_HIDDEN:])
 
+    def branch(self, box: bool) -> list[torch.Tensor]:
+        """The parameters of one output branch, as detached views that write through to the
+        weights: its half of the shared hidden layer (the split :meth:`forward` makes) and its
+        output layer. ``box`` picks the box-size branch, otherwise the heatmap's."""
+        rows = slice(HEAD_HIDDEN, None) if box else slice(None, HEAD_HIDDEN)
+        out = self.box if box else self.heatmap
+        hidden = self.hidden
+        return [
+            hidden.weight.detach()[rows],
+            hidden.bias.detach()[rows],
+            out.weight.detach(),
+            out.bias.detach(),
+        ]
+
 
 def channels_last(features: torch.Tensor) -> torch.Tensor:
     """(B, C, h, w) backbone output -> (B, h, w, C), the layout the head and caches use."""

@@ -42,7 +42,6 @@ from trainee.augment import (
 )
 from trainee.boxes import validate_box
 from trainee.centernet import (
-    HEAD_HIDDEN,
     STRIDE,
     Backbone,
     Head,
@@ -296,6 +295,7 @@ class CenterNetDetector:
             [b for e in events for b in e.boxes],
             (image.shape[0] // STRIDE, image.shape[1] // STRIDE),
         )
+        learn_sizes = self._replay.boxed_views() >= self.config.box_views
         losses = []
         for _ in range(self.config.steps_per_round):
             if self.cached:  # the head alone: closed-form gradients, no autograd graph
@@ -306,17 +306,16 @@ class CenterNetDetector:
                 self._optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 losses.append(float(loss.detach()))
-            self._step()
+            self._step(learn_sizes)
         return float(np.mean(losses))
 
-    def _step(self) -> None:
-        """One Adam step; the box branch keeps its weights until enough views have boxes."""
-        if self._replay.boxed_views() >= self.config.box_views:
+    def _step(self, learn_sizes: bool) -> None:
+        """One Adam step; without ``learn_sizes`` the box branch keeps its weights (until the
+        replay holds boxes on ``box_views`` views)."""
+        if learn_sizes:
             self._optimizer.step()
             return
-        hidden, out = self.head.hidden, self.head.box
-        box = [hidden.weight.detach()[HEAD_HIDDEN:], hidden.bias.detach()[HEAD_HIDDEN:]]
-        box += [out.weight.detach(), out.bias.detach()]
+        box = self.head.branch(box=True)
         before = [p.clone() for p in box]
         self._optimizer.step()
         for p, old in zip(box, before, strict=True):
