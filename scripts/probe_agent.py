@@ -10,6 +10,8 @@ P_T, sum u and ITB, averaged as ``curiosity evaluate`` averages them:
   agent along the trade-off between asking and AP (the paper's w_p fixes it in training);
 * ``--checkpoints`` with more than one file: an ensemble that acts on the mean of the networks'
   Q values, each network keeping its own LSTM state;
+* ``--spacing K``: no ask within K views (on the ring) of a view whose ask was answered with
+  a box, so that later asks go elsewhere;
 * ``--tracker-thresh T``: the tracker's failure threshold t_tr in the environment;
 * ``--set FIELD=VALUE ...``: trainee settings (``CenterNetConfig`` fields), as in
   ``scripts/probe_trainee.py``.
@@ -42,15 +44,31 @@ from trainee.tracker import TrackerConfig
 
 
 class ProbePolicy(AgentPolicy):
-    """The agent acting on the mean Q of several networks, with a bias on the ask."""
+    """The agent acting on the mean Q of several networks, with a bias on the ask and an
+    optional least spacing between its labelled views."""
 
-    def __init__(self, networks: list[QNetwork], ask_bias: float) -> None:
-        self.networks, self.ask_bias = networks, ask_bias
+    def __init__(self, networks: list[QNetwork], ask_bias: float, spacing: int = 0) -> None:
+        self.networks, self.ask_bias, self.spacing = networks, ask_bias, spacing
         super().__init__(networks[0])
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self._states: list[LSTMState | None] = [None] * len(self.networks)
+        self._boxed: list[int] = []  # views whose ask was answered with a box
+        self._last_ask: int | None = None  # the view of the last action, if it was an ask
+        self._block = False  # no ask this step (near a labelled view)
+
+    def act(self, observation: Observation, info: dict) -> int:
+        view = round(float(observation["position"][0]) * 30) % 30
+        if self._last_ask is not None and info.get("tracked_box") is not None:
+            self._boxed.append(self._last_ask)
+        self._last_ask = None
+        self._block = any(min((view - b) % 30, (b - view) % 30) < self.spacing for b in self._boxed)
+        action = super().act(observation, info)
+        self._block = False
+        if action == REQUEST:
+            self._last_ask = view
+        return action
 
     def q_values(self, observation: Observation) -> np.ndarray:
         image, position, elapsed = observation_tensors([observation])
@@ -61,6 +79,8 @@ class ProbePolicy(AgentPolicy):
                 qs.append(q[0, 0].numpy())
         q = np.mean(qs, axis=0)
         q[REQUEST] += self.ask_bias
+        if self._block:
+            q[REQUEST] = -np.inf
         return q
 
 
@@ -68,6 +88,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoints", nargs="+", default=[str(DEFAULT_AGENT)])
     parser.add_argument("--ask-bias", nargs="+", type=float, default=[0.0])
+    parser.add_argument("--spacing", nargs="+", type=int, default=[0])
     parser.add_argument("--tracker-thresh", nargs="+", type=float, default=[0.3])
     parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
     add_episode_args(parser)
@@ -78,17 +99,20 @@ def main() -> None:
     networks = [AgentPolicy.from_checkpoint(c).network for c in args.checkpoints]
     names = "+".join(Path(c).stem for c in args.checkpoints)
     centernet = CenterNetConfig(**parse_overrides(args.set))
-    for thresh, bias in [(t, b) for t in args.tracker_thresh for b in args.ask_bias]:
+    for thresh, bias, spacing in [
+        (t, b, k) for t in args.tracker_thresh for b in args.ask_bias for k in args.spacing
+    ]:
         env = OrbitEnv(
             replace(config.env_config(), tracker=TrackerConfig(detect_thresh=thresh)),
             detector=CenterNetDetector(centernet),
         )
         start = time.perf_counter()
-        policy = ProbePolicy(networks, bias)
+        policy = ProbePolicy(networks, bias, spacing)
         s = summarize([run_episode("agent", env, policy, item) for item in plan], args.budget)
         seconds = time.perf_counter() - start
         print(
             f"{names}  {' '.join(args.set)}  t_tr {thresh}  ask bias {bias:+.2f}  "
+            f"spacing {spacing}  "
             f"P_T {s['P_T']:.3f}  sum_u {s['sum_u']:.2f}  ITB {s['itb']:.4f}  ({seconds:.0f} s)",
             flush=True,
         )
