@@ -38,6 +38,7 @@ from agent.agent_policy import AgentPolicy, Observation, observation_tensors
 from agent.dqn import LSTMState, QNetwork
 from agent.env import REQUEST, OrbitEnv
 from agent.evaluate import plan_episodes, run_episode, summarize
+from agent.orbit import OrbitConfig
 from agent.policies import DEFAULT_AGENT
 from trainee.fast import CenterNetConfig, CenterNetDetector
 from trainee.tracker import TrackerConfig
@@ -47,8 +48,15 @@ class ProbePolicy(AgentPolicy):
     """The agent acting on the mean Q of several networks, with a bias on the ask and an
     optional least spacing between its labelled views."""
 
-    def __init__(self, networks: list[QNetwork], ask_bias: float, spacing: int = 0) -> None:
+    def __init__(
+        self,
+        networks: list[QNetwork],
+        ask_bias: float,
+        spacing: int = 0,
+        orbit: OrbitConfig | None = None,
+    ) -> None:
         self.networks, self.ask_bias, self.spacing = networks, ask_bias, spacing
+        self.orbit = orbit or OrbitConfig()
         super().__init__(networks[0])
 
     def reset(self, seed: int | None = None) -> None:
@@ -59,11 +67,12 @@ class ProbePolicy(AgentPolicy):
         self._block = False  # no ask this step (near a labelled view)
 
     def act(self, observation: Observation, info: dict) -> int:
-        view = round(float(observation["position"][0]) * 30) % 30
+        view = self.orbit.view_index(float(observation["position"][0]) * 360.0)
+        n = self.orbit.n_views
         if self._last_ask is not None and info.get("tracked_box") is not None:
             self._boxed.append(self._last_ask)
         self._last_ask = None
-        self._block = any(min((view - b) % 30, (b - view) % 30) < self.spacing for b in self._boxed)
+        self._block = any(min((view - b) % n, (b - view) % n) < self.spacing for b in self._boxed)
         action = super().act(observation, info)
         self._block = False
         if action == REQUEST:
@@ -107,7 +116,7 @@ def main() -> None:
             detector=CenterNetDetector(centernet),
         )
         start = time.perf_counter()
-        policy = ProbePolicy(networks, bias, spacing)
+        policy = ProbePolicy(networks, bias, spacing, env.config.orbit)
         s = summarize([run_episode("agent", env, policy, item) for item in plan], args.budget)
         seconds = time.perf_counter() - start
         print(
