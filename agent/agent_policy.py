@@ -30,16 +30,18 @@ Observation = dict[str, np.ndarray]
 
 def observation_tensors(
     observations: list[Observation],
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Environment observations -> (image (N, 1, 84, 84, 5) uint8, position (N, 1, 1), time
-    (N, 1, 1))."""
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """Environment observations -> image (N, 1, 84, 84, 5) uint8, position (N, 1, 1) and the
+    scalar inputs by the name :meth:`QNetwork.forward` takes them (time and, where the
+    observations carry it, coverage; each (N, 1, 1))."""
     image = torch.from_numpy(np.stack([o["image"] for o in observations]))[:, None]
 
     def scalar(key: str) -> torch.Tensor:
         values = [np.asarray(o[key], dtype=np.float32).reshape(1) for o in observations]
         return torch.from_numpy(np.stack(values))[:, None]
 
-    return image, scalar("position"), scalar("time")
+    scalars = {k: scalar(k) for k in ("time", "coverage") if k in observations[0]}
+    return image, scalar("position"), scalars
 
 
 class AgentPolicy:
@@ -74,9 +76,9 @@ class AgentPolicy:
 
     def q_values(self, observation: Observation) -> np.ndarray:
         """Q values of the four actions here, advancing the LSTM state by one step."""
-        image, position, time = observation_tensors([observation])
+        image, position, scalars = observation_tensors([observation])
         with torch.no_grad():
-            q, self._state = self.network(image, position, self._state, time)
+            q, self._state = self.network(image, position, self._state, **scalars)
         return q[0, 0].numpy()
 
     def act(self, observation: Observation, info: dict[str, Any]) -> int:

@@ -205,6 +205,7 @@ TRAIN_OPTIONS: tuple[tuple[str, str, str, object, str], ...] = (
     ("--lr", "lr", "float", 1e-4, "Adam learning rate"),
     ("--stored-state", "stored_state", "bool", True, "replay the acting LSTM state (R2D2)"),
     ("--time-input", "time_input", "bool", True, "the network reads the budget share spent"),
+    ("--coverage-input", "coverage_input", "bool", False, "it reads the label coverage too"),
     ("--batch", "batch", "positive", 16, "sequences per update"),
     ("--seq-len", "seq_len", "positive", 16, "steps per sequence (first half: burn-in)"),
     ("--replay-steps", "replay_steps", "positive", 30_000, "replay capacity (35 KB a step)"),

@@ -18,6 +18,11 @@ so the value of moving on to label another view depends on how much time is left
 it: without the time, the state is not Markov for a finite-horizon task (Pardo et al., "Time
 Limits in Reinforcement Learning", 2018), and the LSTM would have to count up to 100 steps
 from sequences of 16.
+
+**Coverage input** (not in the paper; ``coverage_input=True``, which needs the time input): the
+ring distance from the current view to the nearest view trained with a box, as a share of half
+the orbit, (B, T, 1) in [0, 1], concatenated after the time. A second label is worth most far
+from the first, and where the first went is history the image does not show.
 """
 
 from __future__ import annotations
@@ -38,10 +43,16 @@ LSTMState = tuple[torch.Tensor, torch.Tensor]
 class QNetwork(nn.Module):
     """Conv features + position -> LSTM -> dueling Q values (see the module docstring)."""
 
-    def __init__(self, lstm_hidden: int = 256, time_input: bool = False) -> None:
+    def __init__(
+        self, lstm_hidden: int = 256, time_input: bool = False, coverage_input: bool = False
+    ) -> None:
         super().__init__()
+        if coverage_input and not time_input:
+            # The LSTM's input width is what tells a stored network's inputs (agent.checkpoint).
+            raise ValueError("the coverage input comes after the time input: set both")
         self.lstm_hidden = lstm_hidden
         self.time_input = time_input
+        self.coverage_input = coverage_input
         # 84 -> 20 -> 9 -> 7 -> 1: the 7x7 last kernel sees the whole 7x7 map (paper, Fig. 3).
         self.conv = nn.Sequential(
             nn.Conv2d(IMAGE_SHAPE[2], 32, kernel_size=8, stride=4),
@@ -53,9 +64,13 @@ class QNetwork(nn.Module):
             nn.Conv2d(64, CONV_FEATURES, kernel_size=7, stride=1),
             nn.ReLU(),
         )
-        self.lstm = nn.LSTM(CONV_FEATURES + 1 + int(time_input), lstm_hidden, batch_first=True)
+        self.lstm = nn.LSTM(self.input_width(), lstm_hidden, batch_first=True)
         self.value = nn.Linear(lstm_hidden, 1)
         self.advantage = nn.Linear(lstm_hidden, N_ACTIONS)
+
+    def input_width(self) -> int:
+        """The LSTM's input: the conv features, the position and the scalars read."""
+        return CONV_FEATURES + 1 + int(self.time_input) + int(self.coverage_input)
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
         """(N, 84, 84, 5) uint8 -> (N, 512, 1, 1) float conv output."""
@@ -69,21 +84,27 @@ class QNetwork(nn.Module):
         position: torch.Tensor,
         state: LSTMState | None = None,
         time: torch.Tensor | None = None,
+        coverage: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, LSTMState]:
         """Q values of every step and the LSTM state after the last one.
 
         ``image`` (B, T, 84, 84, 5) uint8, ``position`` (B, T, 1) float, ``state`` (h, c) each
         (1, B, lstm_hidden) or None for zeros (an episode's start), ``time`` (B, T, 1) the
-        budget share spent (read only by a network with ``time_input``, which requires it).
+        budget share spent (read only by a network with ``time_input``, which requires it),
+        ``coverage`` (B, T, 1) likewise for ``coverage_input``.
         Returns q (B, T, 4) and the new state, which a caller acting step by step passes back.
         """
         b, t = image.shape[:2]
         feats = self.features(image.reshape(b * t, *image.shape[2:])).reshape(b, t, CONV_FEATURES)
         scalars = [position.reshape(b, t, 1).to(feats.dtype)]
-        if self.time_input:
-            if time is None:
-                raise ValueError("this network reads the time input: pass time=")
-            scalars.append(time.reshape(b, t, 1).to(feats.dtype))
+        for name, value, read in (
+            ("time", time, self.time_input),
+            ("coverage", coverage, self.coverage_input),
+        ):
+            if read:
+                if value is None:
+                    raise ValueError(f"this network reads the {name} input: pass {name}=")
+                scalars.append(value.reshape(b, t, 1).to(feats.dtype))
         x = torch.cat([feats, *scalars], dim=2)
         out, new_state = self.lstm(x, state)
         value, advantage = self.value(out), self.advantage(out)
@@ -217,10 +238,10 @@ def td_loss(
     state = None
     if "state_h" in batch:
         state = (batch["state_h"].unsqueeze(0), batch["state_c"].unsqueeze(0))
-    time = batch.get("time")
-    q_all, _ = online(obs, pos, state, time)
+    scalars = {k: batch[k] for k in ("time", "coverage") if k in batch}
+    q_all, _ = online(obs, pos, state, **scalars)
     with torch.no_grad():
-        q_target_all, _ = target(obs, pos, state, time)
+        q_target_all, _ = target(obs, pos, state, **scalars)
     targets = double_q_targets(
         q_all[:, 1:].detach(),
         q_target_all[:, 1:],

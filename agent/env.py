@@ -14,8 +14,10 @@ with ``R_gt = -1`` on a request, where ``P_i`` is the trainee's AP over the whol
 space. A stay with nothing tracked costs no time: it does not count towards the budget ``T``, and
 ``max_steps`` caps the total so that no episode runs forever.
 
-The observation is the 84x84x5 state, the position (azimuth / 360) and the share of the budget
-spent (``time / T``), which the paper's network does not read but a time-aware one does.
+The observation is the 84x84x5 state, the position (azimuth / 360), the share of the budget
+spent (``time / T``) and the label coverage (ring distance to the nearest view trained with a
+box, as a share of half the orbit; 1 before any). The paper's network reads the first two; the
+time-aware and coverage-aware ones (``agent.dqn``) the others too.
 
 The exploration space comes from the simulator by scene seed, or from ``options["space"]`` (a
 recorded real orbit). AP is only recomputed after a training round: nothing else changes it.
@@ -24,6 +26,7 @@ recorded real orbit). AP is only recomputed after a training round: nothing else
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -112,16 +115,38 @@ def draw_state(
     return state
 
 
+def coverage(orbit: OrbitConfig, view: int, boxed: Iterable[int]) -> float:
+    """Ring distance from ``view`` to the nearest view trained with a box, as a share of half
+    the orbit (0 on such a view, 1 at the opposite side or before any box).
+
+    A second label pays most far from the first (README: the agent), but the image cannot show
+    where earlier labels went, and the LSTM would have to remember it over more steps than a
+    replayed sequence holds: the same reason the time input exists.
+    """
+    half = orbit.n_views // 2
+    distances = [abs(view - b) % orbit.n_views for b in boxed]
+    if not distances:
+        return 1.0
+    return min(min(d, orbit.n_views - d) for d in distances) / half
+
+
 def observation(
-    state: np.ndarray, orbit: OrbitConfig, view: int, time: int, budget: int
+    state: np.ndarray,
+    orbit: OrbitConfig,
+    view: int,
+    time: int,
+    budget: int,
+    boxed: Iterable[int] = (),
 ) -> dict[str, np.ndarray]:
-    """The agent's observation: the state image, the position (azimuth / 360) and the budget
-    share spent. The environment and the flight mission both build it here, so the policy sees
-    the same inputs in simulation and in flight."""
+    """The agent's observation: the state image, the position (azimuth / 360), the budget
+    share spent and the label coverage (:func:`coverage` of the views in ``boxed``). The
+    environment and the flight mission both build it here, so the policy sees the same inputs
+    in simulation and in flight."""
     return {
         "image": state,
         "position": np.array([orbit.azimuth_deg(view) / 360.0], dtype=np.float32),
         "time": np.array([min(1.0, time / budget)], dtype=np.float32),
+        "coverage": np.array([coverage(orbit, view, boxed)], dtype=np.float32),
     }
 
 
@@ -147,6 +172,7 @@ class OrbitEnv(gym.Env):
                 "image": spaces.Box(0, 255, (AGENT_SIZE, AGENT_SIZE, 5), dtype=np.uint8),
                 "position": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
                 "time": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
+                "coverage": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
             }
         )
         self._n = n
@@ -176,6 +202,8 @@ class OrbitEnv(gym.Env):
         self.detector.prepare(np.ascontiguousarray(self.space.views))
         self.tracker.reset()
         self.tracked: np.ndarray | None = None
+        self.boxed: set[int] = set()
+        """Views trained on with a box (the operator's or the tracker's), for the coverage."""
         self._scale = AGENT_SIZE / self.space.image_size[1]
         self._evaluate()
         self.P = [self.ap]
@@ -218,9 +246,11 @@ class OrbitEnv(gym.Env):
                 self.tracker.reset()
             else:
                 self.tracker.init(self.space.views[self.view], truth)
+                self.boxed.add(self.view)
         elif self.tracked is not None:  # stay or move: train on the tracked box first
             self.detector.training_round(self.view, self.tracked)
             trained = True
+            self.boxed.add(self.view)
         if action in (LEFT, RIGHT):
             self.view = self.config.orbit.neighbour(self.view, 1 if action == LEFT else -1)
         self.tracked = self.tracker.update(self.space.views[self.view])
@@ -245,7 +275,9 @@ class OrbitEnv(gym.Env):
         assert self.space is not None
         current = self.detections[self.view].above(self.config.detection_threshold)
         image = draw_state(self.space.agent_views[self.view], self.tracked, current, self._scale)
-        return observation(image, self.config.orbit, self.view, self.time, self.config.budget)
+        return observation(
+            image, self.config.orbit, self.view, self.time, self.config.budget, self.boxed
+        )
 
     def _info(self, trained: bool, requested: bool) -> dict[str, Any]:
         return {

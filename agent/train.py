@@ -97,6 +97,11 @@ class TrainConfig:
     paper): with it the state is Markov for the finite budget, so "label a second view once
     the first has had enough rounds" needs no counting in the LSTM. Off: the paper's inputs.
     On by default since the shipped agent has it; runs from before this field had it off."""
+    coverage_input: bool = False
+    """The network also reads the label coverage (``agent.dqn``; not in the paper; needs
+    ``time_input``): how far the nearest view trained with a box is, which decides whether a
+    second label pays. With ``init_from`` a network without it starts with a zero weight on it,
+    so the run begins from that network's policy exactly."""
     replay_steps: int = 30_000
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000
@@ -195,6 +200,8 @@ class TrainConfig:
             raise ValueError("need 0 < epsilon_fraction <= 1 and 0 <= gamma <= 1")
         if min(self.curriculum) < 0 or self.curriculum_spread < 0 or self.eval_every < 0:
             raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
+        if self.coverage_input and not self.time_input:
+            raise ValueError("coverage_input needs time_input")
         if self.decoys[0] > self.decoys[1]:
             raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
         for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run
@@ -239,6 +246,18 @@ RESUMABLE_CHANGES = frozenset(
 )
 
 
+def widened(start: QNetwork, net: QNetwork) -> dict[str, torch.Tensor]:
+    """``start``'s weights for ``net``, which may read the coverage input where ``start`` does
+    not: its LSTM weight on that input starts at zero, so ``net`` acts exactly as ``start``."""
+    weights = start.state_dict()
+    if start.coverage_input or not net.coverage_input:
+        return weights
+    key = "lstm.weight_ih_l0"
+    w = weights[key]
+    weights[key] = torch.cat([w, torch.zeros(w.shape[0], 1, dtype=w.dtype)], dim=1)
+    return weights
+
+
 def stored_states(
     lstm_state: tuple[torch.Tensor, torch.Tensor] | None, n: int, size: int
 ) -> list[tuple[np.ndarray, np.ndarray] | None]:
@@ -273,7 +292,11 @@ def train(
         # -- setup ---------------------------------------------------------------------------
         torch.manual_seed(config.seed)
         rng = np.random.default_rng(config.seed)
-        q_net = QNetwork(config.lstm_hidden, time_input=config.time_input)
+        q_net = QNetwork(
+            config.lstm_hidden,
+            time_input=config.time_input,
+            coverage_input=config.coverage_input,
+        )
         target = copy.deepcopy(q_net)
         optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr)
         state_size = config.lstm_hidden if config.stored_state else 0
@@ -305,7 +328,7 @@ def train(
                         f"{init}: its network has {name} {getattr(start, name)}, "
                         f"this run {getattr(config, name)}"
                     )
-            q_net.load_state_dict(start.state_dict())
+            q_net.load_state_dict(widened(start, q_net))
             target.load_state_dict(q_net.state_dict())
             log.info("network initialised from %s", config.init_from)
         averages = WeightAverages(q_net, config.averages)
@@ -382,10 +405,10 @@ def train(
                 while any(r is None for r in results):
                     if stop.requested:
                         raise KeyboardInterrupt
-                    images, positions, times = observation_tensors(obs)
+                    images, positions, scalars = observation_tensors(obs)
                     before = stored_states(lstm_state, len(ids), state_size)
                     with torch.no_grad():
-                        q, lstm_state = q_net(images, positions, lstm_state, times)
+                        q, lstm_state = q_net(images, positions, lstm_state, **scalars)
                     allowed = allowed_actions(images[:, 0])
                     greedy = masked(q[:, 0], allowed).argmax(dim=1).tolist()
                     for j, e in enumerate(ids):

@@ -32,6 +32,7 @@ SCENE_SEEDS = (1_000_000, 9_000_000)
 ADDED_FIELDS: dict[str, Any] = {
     "stored_state": False,
     "time_input": False,
+    "coverage_input": False,
     "guides": (),
     "guide_fraction": 0.0,
     "decoys": (0, 0),

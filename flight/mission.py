@@ -120,6 +120,8 @@ class Mission:
             self.space = read_space(config.eval_space)
         self.view = config.start_view % config.orbit.n_views
         self.tracked: np.ndarray | None = None
+        self.boxed: set[int] = set()
+        """Views trained on with a box, for the observation's label coverage."""
         self.timings = Timings()
         self.actions: list[str] = []
         self.visited: list[dict[str, float]] = []
@@ -155,10 +157,12 @@ class Mission:
             }
         )
 
-    async def _train(self, image: np.ndarray, box: np.ndarray | None) -> None:
+    async def _train(self, view: int, image: np.ndarray, box: np.ndarray | None) -> None:
         with self.timings.phase("training"):
             await asyncio.to_thread(self.detector.training_round, image, box)
         self.training_rounds += 1
+        if box is not None:
+            self.boxed.add(view)
 
     async def _evaluate(self) -> None:
         if self.space is None:
@@ -176,7 +180,7 @@ class Mission:
         time budget."""
         view84 = cv2.resize(image, (AGENT_SIZE, AGENT_SIZE), interpolation=cv2.INTER_AREA)
         state = draw_state(view84, self.tracked, dets, AGENT_SIZE / image.shape[1])
-        return observation(state, self.config.orbit, self.view, step, self.config.steps)
+        return observation(state, self.config.orbit, self.view, step, self.config.steps, self.boxed)
 
     def _info(self, step: int, trained: bool) -> dict[str, Any]:
         return {
@@ -218,7 +222,7 @@ class Mission:
             step,
             f"operator: visible={answer.visible} box={answer.box} in {answer.latency_s:.2f} s",
         )
-        await self._train(frame.image, answer.box)
+        await self._train(self.view, frame.image, answer.box)
         if answer.box is None:
             self.tracker.reset()
         else:
@@ -227,11 +231,12 @@ class Mission:
 
     async def _move(self, link: VehicleLink, step: int, action: int, frame: Any) -> None:
         """Fly to the neighbouring view; the previous view's training round runs meanwhile."""
+        left = self.view
         self.view = self.config.orbit.neighbour(self.view, 1 if action == LEFT else -1)
         wp = self.geo.waypoint(self.view)
         async with asyncio.TaskGroup() as tg:
             if self.tracked is not None:
-                tg.create_task(self._train(frame.image, self.tracked))
+                tg.create_task(self._train(left, frame.image, self.tracked))
             with self.timings.phase("moving"):
                 pose = await link.goto_and_wait(wp)
         self._arrived(step, pose)
@@ -265,7 +270,7 @@ class Mission:
         elif action in (LEFT, RIGHT):
             await self._move(link, step, action, frame)
         elif action == STAY and self.tracked is not None:
-            await self._train(frame.image, self.tracked)
+            await self._train(self.view, frame.image, self.tracked)
         trained = self.training_rounds > trained_before
         if trained:
             await self._evaluate()
