@@ -328,6 +328,8 @@ def train(
                         f"{init}: its network has {name} {getattr(start, name)}, "
                         f"this run {getattr(config, name)}"
                     )
+            if start.coverage_input and not config.coverage_input:
+                raise CheckpointError(f"{init}: its network reads the coverage, this run's not")
             q_net.load_state_dict(widened(start, q_net))
             target.load_state_dict(q_net.state_dict())
             log.info("network initialised from %s", config.init_from)

@@ -23,7 +23,7 @@ from agent.dqn import QNetwork, double_q_targets, latter_half_mask, sequence_los
 from agent.env import LEFT, REQUEST, RIGHT, EnvConfig, OrbitEnv
 from agent.policies import make_policy
 from agent.replay import SequenceReplay
-from agent.train import TrainConfig, train
+from agent.train import TrainConfig, train, widened
 from agent.training_support import ADDED_FIELDS, checkpoint_state, to_tensors
 from curiosity_cli import main
 from sitl.scene import render_space
@@ -111,6 +111,7 @@ def obs_of(episode: int, step: int) -> dict[str, np.ndarray]:
         "image": image,
         "position": np.array([step / 100], dtype=np.float32),
         "time": np.array([step / 200], dtype=np.float32),
+        "coverage": np.array([1 - step / 300], dtype=np.float32),
     }
 
 
@@ -258,6 +259,50 @@ def test_a_time_aware_network_reads_the_time_and_learns_from_the_replayed_time(
         direct, _ = timed(torch.from_numpy(o["image"])[None, None],
                           torch.from_numpy(o["position"])[None, None], None,
                           torch.from_numpy(o["time"])[None, None])  # fmt: skip
+    np.testing.assert_allclose(policy.q_values(o), direct[0, 0].numpy(), rtol=1e-6)
+
+
+def test_a_coverage_aware_network_reads_the_coverage_and_starts_from_a_network_without_it(
+    tmp_path: Path,
+) -> None:
+    image, position = images(2, 3)
+    time, near, far = torch.rand(2, 3, 1), torch.zeros(2, 3, 1), torch.ones(2, 3, 1)
+    with pytest.raises(ValueError, match="after the time"):
+        QNetwork(lstm_hidden=32, coverage_input=True)
+    torch.manual_seed(2)
+    timed = QNetwork(lstm_hidden=32, time_input=True).eval()
+    covered = QNetwork(lstm_hidden=32, time_input=True, coverage_input=True).eval()
+    assert covered.lstm.weight_ih_l0.shape[1] == timed.lstm.weight_ih_l0.shape[1] + 1
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="coverage="):
+            covered(image, position, None, time)
+        assert not torch.allclose(covered(image, position, None, time, near)[0],
+                                  covered(image, position, None, time, far)[0])  # fmt: skip
+        # Widened from the time-aware network, it acts exactly as that one, at any coverage.
+        covered.load_state_dict(widened(timed, covered))
+        for c in (near, far):
+            torch.testing.assert_close(covered(image, position, None, time, c)[0],
+                                       timed(image, position, None, time)[0])  # fmt: skip
+
+    replay = SequenceReplay(100, seq_len=4)
+    fill(replay, [5, 7])
+    batch = replay.sample(8, np.random.default_rng(0))
+    steps = batch["obs"][..., 0, 0, 1].astype(np.float32)
+    np.testing.assert_allclose(batch["coverage"][..., 0], np.where(steps > 0, 1 - steps / 300, 1))
+    loss = td_loss(covered, covered, to_tensors(batch), 0.99)
+    loss.backward()
+    assert covered.lstm.weight_ih_l0.grad[:, -1].abs().sum() > 0  # the coverage column learns
+
+    save_checkpoint({"format": "curiosity-dqn/1", "lstm_hidden": 32,
+                     "network": covered.state_dict()}, tmp_path / "c.pt")  # fmt: skip
+    policy = AgentPolicy.from_checkpoint(tmp_path / "c.pt")
+    assert policy.network.time_input and policy.network.coverage_input
+    o = obs_of(0, 3)
+    with torch.no_grad():
+        direct, _ = covered(*(torch.from_numpy(o[k])[None, None]
+                              for k in ("image", "position")), None,
+                            torch.from_numpy(o["time"])[None, None],
+                            torch.from_numpy(o["coverage"])[None, None])  # fmt: skip
     np.testing.assert_allclose(policy.q_values(o), direct[0, 0].numpy(), rtol=1e-6)
 
 

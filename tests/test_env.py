@@ -6,7 +6,18 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from agent import ENV_ID
-from agent.env import LEFT, REQUEST, RIGHT, STAY, EnvConfig, OrbitEnv, draw_state, reward
+from agent.env import (
+    LEFT,
+    REQUEST,
+    RIGHT,
+    STAY,
+    EnvConfig,
+    OrbitEnv,
+    coverage,
+    draw_state,
+    reward,
+)
+from agent.orbit import OrbitConfig
 from trainee.detector import Detections
 from trainee.fast import CenterNetDetector
 
@@ -67,6 +78,31 @@ def test_move_trains_on_the_previous_view_then_moves(env: OrbitEnv) -> None:
     assert obs["position"][0] == pytest.approx(env.config.orbit.azimuth_deg(info["view"]) / 360)
     env.step(LEFT)
     assert env.view == start
+
+
+def test_coverage_is_the_ring_distance_to_the_nearest_boxed_view() -> None:
+    orbit = OrbitConfig()
+    assert coverage(orbit, 4, []) == 1.0  # no box yet: as far as the orbit allows
+    assert coverage(orbit, 4, [4]) == 0.0
+    assert coverage(orbit, 1, [28]) == pytest.approx(3 / 15)  # across view 0, the short way
+    assert coverage(orbit, 10, [25, 12]) == pytest.approx(2 / 15)
+    assert coverage(orbit, 0, [15]) == 1.0
+
+
+def test_coverage_follows_the_views_trained_with_a_box(env: OrbitEnv) -> None:
+    start = find_start(env)
+    obs, _ = env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    assert obs["coverage"][0] == 1.0
+    obs, *_ = env.step(REQUEST)
+    assert obs["coverage"][0] == 0.0 and env.boxed == {start}
+    env.tracker.reset()  # lose the track: the moves below train nothing
+    env.tracked = None
+    for k in range(1, 4):
+        obs, *_ = env.step(RIGHT)
+        assert obs["coverage"][0] == pytest.approx(k / 15)
+    assert env.boxed == {start}
+    env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    assert env.boxed == set()  # a new episode starts uncovered
 
 
 def test_stay_without_a_track_trains_nothing_and_costs_no_time(env: OrbitEnv) -> None:

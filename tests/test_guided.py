@@ -158,6 +158,14 @@ def test_guided_episodes_follow_the_rule_and_a_warm_start_keeps_the_network(
         assert torch.equal(value, second["network"][name]), name
         assert torch.equal(value, second["target"][name]), name
 
+    # One that also reads the coverage starts from it with a zero weight on the new input.
+    covered = tiny(init_from=str(first), learning_starts=10_000, coverage_input=True)
+    third = load_checkpoint(train(covered, tmp_path / "c", progress=False))
+    w, w3 = trained["network"]["lstm.weight_ih_l0"], third["network"]["lstm.weight_ih_l0"]
+    assert torch.equal(w3[:, :-1], w) and not w3[:, -1].any()
+    with pytest.raises(CheckpointError, match="reads the coverage"):
+        train(tiny(init_from=str(tmp_path / "c" / "checkpoint.pt")), tmp_path / "d", progress=False)
+
 
 def test_a_warm_start_that_does_not_fit_is_refused_naming_the_file(tmp_path: Path) -> None:
     first = train(tiny(episodes=1, n_envs=1), tmp_path / "a", progress=False)
