@@ -80,11 +80,11 @@ class ProbePolicy(AgentPolicy):
         return action
 
     def q_values(self, observation: Observation) -> np.ndarray:
-        image, position, elapsed = observation_tensors([observation])
+        image, position, scalars = observation_tensors([observation])
         qs = []
         with torch.no_grad():
             for i, network in enumerate(self.networks):
-                q, self._states[i] = network(image, position, self._states[i], elapsed)
+                q, self._states[i] = network(image, position, self._states[i], **scalars)
                 qs.append(q[0, 0].numpy())
         q = np.mean(qs, axis=0)
         q[REQUEST] += self.ask_bias
