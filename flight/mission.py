@@ -412,6 +412,7 @@ class Mission:
             "accepted_replies": self.accepted,
             "rejected_replies": [list(r) for r in getattr(self, "rejected", [])],
             "training_rounds": self.training_rounds,
+            "boxed_views": sorted(self.boxed),
             "ap": self.ap_history,
             "visited": self.visited,
             "timings": self.timings.summary(),

@@ -84,6 +84,10 @@ def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
     assert summary["safe_state"] == "returned and landed"
     assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
     _check_orbit(summary)
+    # The observation's coverage counts every view trained with a box, and only visited ones.
+    boxed = {ORBIT.view_index(a["azimuth_deg"]) for a in answers if a["box"] is not None}
+    assert boxed and boxed <= set(summary["boxed_views"])
+    assert set(summary["boxed_views"]) <= {v["view"] for v in summary["visited"]}
     assert summary["training_rounds"] >= 1 and len(summary["ap"]) >= 2
     for phase in ("decision", "tracker", "frame_grab", "logging", "moving", "training"):
         assert summary["timings"][phase]["count"] >= 1, phase
