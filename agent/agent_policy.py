@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from agent.checkpoint import load_checkpoint, network_from_checkpoint
-from agent.dqn import LSTMState, QNetwork, allowed_actions
+from agent.dqn import SCALAR_INPUTS, LSTMState, QNetwork, allowed_actions
 from agent.env import LEFT, REQUEST, RIGHT
 
 Observation = dict[str, np.ndarray]
@@ -40,7 +40,7 @@ def observation_tensors(
         values = [np.asarray(o[key], dtype=np.float32).reshape(1) for o in observations]
         return torch.from_numpy(np.stack(values))[:, None]
 
-    scalars = {k: scalar(k) for k in ("time", "coverage") if k in observations[0]}
+    scalars = {k: scalar(k) for k in SCALAR_INPUTS if k in observations[0]}
     return image, scalar("position"), scalars
 
 

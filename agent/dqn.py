@@ -36,6 +36,9 @@ IMAGE_SHAPE = (84, 84, 5)
 CONV_FEATURES = 512
 """Channels of the last convolution, whose output is 1x1: the image's feature vector."""
 
+SCALAR_INPUTS = ("time", "coverage")
+"""The optional scalar inputs, by the keyword :meth:`QNetwork.forward` takes them and the key
+observations and replay batches carry them under, in the order the LSTM reads them."""
 LSTMState = tuple[torch.Tensor, torch.Tensor]
 """(h, c), each (1, B, lstm_hidden): PyTorch's layout for a one-layer LSTM."""
 
@@ -238,7 +241,7 @@ def td_loss(
     state = None
     if "state_h" in batch:
         state = (batch["state_h"].unsqueeze(0), batch["state_c"].unsqueeze(0))
-    scalars = {k: batch[k] for k in ("time", "coverage") if k in batch}
+    scalars = {k: batch[k] for k in SCALAR_INPUTS if k in batch}
     q_all, _ = online(obs, pos, state, **scalars)
     with torch.no_grad():
         q_target_all, _ = target(obs, pos, state, **scalars)
@@ -264,6 +267,7 @@ def td_loss(
 __all__ = [
     "IMAGE_SHAPE",
     "N_ACTIONS",
+    "SCALAR_INPUTS",
     "QNetwork",
     "allowed_actions",
     "double_q_targets",

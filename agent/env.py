@@ -124,10 +124,7 @@ def coverage(orbit: OrbitConfig, view: int, boxed: Iterable[int]) -> float:
     replayed sequence holds: the same reason the time input exists.
     """
     half = orbit.n_views // 2
-    distances = [abs(view - b) % orbit.n_views for b in boxed]
-    if not distances:
-        return 1.0
-    return min(min(d, orbit.n_views - d) for d in distances) / half
+    return min((orbit.ring_distance(view, b) for b in boxed), default=half) / half
 
 
 def observation(

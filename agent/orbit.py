@@ -71,6 +71,11 @@ class OrbitConfig:
         """Nearest view index of an azimuth in degrees (any real value, wrapped)."""
         return round((azimuth_deg % 360.0) / self.step_deg) % self.n_views
 
+    def ring_distance(self, a: int, b: int) -> int:
+        """Moves between two views the short way round (0 to ``n_views // 2``)."""
+        d = (a - b) % self.n_views
+        return min(d, self.n_views - d)
+
     def neighbour(self, view: int, steps: int) -> int:
         """View reached by ``steps`` moves; positive is left (counter-clockwise)."""
         return (view + steps) % self.n_views

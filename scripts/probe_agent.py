@@ -68,11 +68,10 @@ class ProbePolicy(AgentPolicy):
 
     def act(self, observation: Observation, info: dict) -> int:
         view = self.orbit.view_index(float(observation["position"][0]) * 360.0)
-        n = self.orbit.n_views
         if self._last_ask is not None and info.get("tracked_box") is not None:
             self._boxed.append(self._last_ask)
         self._last_ask = None
-        self._block = any(min((view - b) % n, (b - view) % n) < self.spacing for b in self._boxed)
+        self._block = any(self.orbit.ring_distance(view, b) < self.spacing for b in self._boxed)
         action = super().act(observation, info)
         self._block = False
         if action == REQUEST:

@@ -38,6 +38,9 @@ def test_neighbouring_views_are_delta_alpha_apart_and_wrap() -> None:
         assert orbit.view_index(orbit.azimuth_deg(v)) == v
         assert orbit.view_index(orbit.azimuth_deg(v) + 5.9) == v
         assert orbit.view_index(orbit.azimuth_deg(v) - 360.0) == v
+        # The moves between two views, the short way round, match stepping one view at a time.
+        for k in range(-15, 16):
+            assert orbit.ring_distance(v, orbit.neighbour(v, k)) == abs(k)
 
 
 def test_heading_points_the_nose_at_the_centre() -> None:
