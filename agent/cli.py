@@ -32,6 +32,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of scenes, sampling and init")
     p.add_argument(
+        "--prior-scenes",
+        type=non_negative_int,
+        default=600,
+        help="scenes the size prior is fitted on, after the pretraining scenes (0: no prior)",
+    )
+    p.add_argument(
+        "--size-prior-only",
+        action="store_true",
+        help="fit only the size prior for the weights already in --out, and add it to that file",
+    )
+    p.add_argument(
         "--out",
         type=Path,
         default=None,
@@ -108,17 +119,28 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
 def run_pretrain(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     import torch
 
-    from agent.pretraining import PretrainDataConfig, run_pretraining
+    from agent.pretraining import PretrainDataConfig, add_size_prior, run_pretraining
     from trainee.pretrain import PretrainConfig
-    from trainee.weights import BUILTIN
+    from trainee.size_prior import SizePriorConfig
+    from trainee.weights import BUILTIN, WeightsError
 
     torch.set_num_threads(2)
     view = {} if args.view_weight is None else {"view_weight": args.view_weight}
     config = PretrainDataConfig(
         scenes=args.scenes,
         pretrain=PretrainConfig(steps=args.steps, seed=args.seed, **view),
+        prior_scenes=args.prior_scenes,
+        size_prior=SizePriorConfig(seed=args.seed),
     )
-    path = run_pretraining(config, args.out or BUILTIN)
+    if args.size_prior_only:
+        if not args.prior_scenes:
+            parser.error("--size-prior-only needs --prior-scenes of at least 1")
+        try:
+            path = add_size_prior(config, args.out or BUILTIN)
+        except WeightsError as exc:
+            parser.error(str(exc))
+    else:
+        path = run_pretraining(config, args.out or BUILTIN)
     print(path)
     return 0
 

@@ -12,12 +12,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
-from sitl.scene import render_orbit
+from sitl.scene import RenderedOrbit, render_orbit
 from sitl.world import OBSTACLES, SUBJECTS, SceneConfig
+from trainee.centernet import Backbone, Head
 from trainee.pretrain import PretrainConfig, PretrainData, pretrain
-from trainee.weights import BUILTIN, save_centernet
+from trainee.size_prior import SizePrior, SizePriorConfig, centre_samples, fit_size_prior
+from trainee.weights import BUILTIN, load_centernet, save_centernet
 
 log = logging.getLogger(__name__)
 
@@ -44,23 +47,43 @@ class PretrainDataConfig:
     """View size in pixels (must match the trainee's)."""
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     """The optimisation itself."""
+    prior_scenes: int = 600
+    """Scenes, after the pretraining scenes in the same seed range, whose object centres the
+    size prior is fitted on (0: no prior). 600 scenes are about 180,000 centres; the fitted
+    prior's error on 40 held-out scenes was the same at 300 and 600 (measured L1 0.50 per
+    target sum at 600)."""
+    size_prior: SizePriorConfig = field(default_factory=SizePriorConfig)
+    """The size prior's fit."""
+
+
+def _render(config: PretrainDataConfig, i: int) -> RenderedOrbit:
+    """Pretraining scene ``i`` of the config's seed range, with its decoys by index."""
+    seed = SEED_OFFSET + config.pretrain.seed * 100_000 + i
+    decoys = i % (config.max_decoys + 1)
+    return render_orbit(
+        SceneConfig(n_obs=config.n_obs, decoys=decoys, image_size=config.image_size), seed
+    )
+
+
+def _labelled(config: PretrainDataConfig, boxes: np.ndarray) -> np.ndarray:
+    """Which of a view's (k, 4) object boxes are labelled: visible and at least min_box_px."""
+    ok = ~np.isnan(boxes[:, 0])
+    ok[ok] = (
+        np.minimum(boxes[ok, 2] - boxes[ok, 0], boxes[ok, 3] - boxes[ok, 1]) >= config.min_box_px
+    )
+    return ok
 
 
 def build_data(config: PretrainDataConfig) -> PretrainData:
     """Render the pretraining scenes; every visible object of every view is a labelled box."""
     images, boxes, kinds, colours, instances, scenes = [], [], [], [], [], []
     for i in tqdm(range(config.scenes), desc="render", unit="scene", mininterval=2.0):
-        seed = SEED_OFFSET + config.pretrain.seed * 100_000 + i
-        decoys = i % (config.max_decoys + 1)
-        orbit = render_orbit(
-            SceneConfig(n_obs=config.n_obs, decoys=decoys, image_size=config.image_size), seed
-        )
+        orbit = _render(config, i)
         kind_ids = np.array([KINDS.index(o.kind) for o in orbit.scene.objects])
         rgb = np.array([o.parts[0].colour for o in orbit.scene.objects])
         for v in range(orbit.space.n_views):
             b = orbit.object_boxes[v]
-            ok = ~np.isnan(b[:, 0])
-            ok[ok] = np.minimum(b[ok, 2] - b[ok, 0], b[ok, 3] - b[ok, 1]) >= config.min_box_px
+            ok = _labelled(config, b)
             images.append(orbit.space.views[v])
             boxes.append(b[ok])
             kinds.append(kind_ids[ok])
@@ -79,6 +102,10 @@ def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
         sum(len(b) for b in data.boxes),
     )
     backbone, head, summary = pretrain(data, config.pretrain)
+    del data
+    prior = None
+    if config.prior_scenes:
+        prior, summary["size_prior"] = run_size_prior(config, backbone)
     meta = {
         **summary,
         "scenes": config.scenes,
@@ -87,4 +114,28 @@ def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
         "seed": config.pretrain.seed,
         "view_weight": config.pretrain.view_weight,
     }
-    return save_centernet(backbone, head, out, meta)
+    return save_centernet(backbone, head, out, meta, prior)
+
+
+def run_size_prior(config: PretrainDataConfig, backbone: Backbone) -> tuple[SizePrior, dict]:
+    """Fit the size prior on ``backbone``'s features of the ``prior_scenes`` scenes that follow
+    the pretraining scenes. Scene by scene, so only the object centres stay in memory."""
+    inputs, targets = [], []
+    first = config.scenes
+    for i in tqdm(range(first, first + config.prior_scenes), desc="render", unit="scene"):
+        orbit = _render(config, i)
+        boxes = [b[_labelled(config, b)] for b in orbit.object_boxes]
+        x, y = centre_samples(backbone.eval(), orbit.space.views, boxes)
+        inputs.append(x)
+        targets.append(y)
+    prior, summary = fit_size_prior(torch.cat(inputs), torch.cat(targets), config.size_prior)
+    return prior, {**summary, "scenes": [first, first + config.prior_scenes]}
+
+
+def add_size_prior(config: PretrainDataConfig, path: Path) -> Path:
+    """Fit a size prior for the base weights in ``path`` and store it there (the rest of the
+    file unchanged): how a weights file made before the prior gets one."""
+    backbone, head = Backbone(), Head()
+    meta = load_centernet(backbone, head, path)
+    prior, meta["size_prior"] = run_size_prior(config, backbone)
+    return save_centernet(backbone, head, path, meta, prior)

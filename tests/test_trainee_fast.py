@@ -188,11 +188,12 @@ def test_sizes_learnt_from_one_view_fit_the_other_views_worse(spaces) -> None:
 
 def test_sizes_learnt_from_labels_all_round_fit_better(spaces) -> None:
     """Two laps of labels (orbit's labelling): once enough views have boxes the box branch
-    learns, and its boxes fit the subject better than the pretrained regression kept
-    throughout (``box_views`` above the number of views)."""
+    learns, and its boxes fit the subject better than the head's pretrained regression kept
+    throughout (``box_views`` above the number of views). On these rendered scenes the size
+    prior fits better still (below); on the field recordings learnt sizes beat it."""
     fit = {}
     for needed in (CenterNetConfig().box_views, 31):
-        det = CenterNetDetector(CenterNetConfig(box_views=needed))
+        det = CenterNetDetector(CenterNetConfig(box_views=needed, size_prior=False))
         fit[needed] = []
         for seed, space in zip(SEEDS, spaces, strict=True):
             det.reset(seed)
@@ -202,6 +203,28 @@ def test_sizes_learnt_from_labels_all_round_fit_better(spaces) -> None:
     learnt, kept = fit[CenterNetConfig().box_views], fit[31]
     assert all(a > b for a, b in zip(learnt, kept, strict=True)), fit
     assert np.mean(learnt) > np.mean(kept) + 0.01, fit
+
+
+def test_the_size_prior_fits_the_subject_better_than_the_head_branch(spaces) -> None:
+    """Sizes held (one labelled view, 60 rounds on it; and two laps of labels with
+    ``box_views`` above the number of views): the size prior's boxes on the subject overlap the
+    truth more than the head's own pretrained box branch's, on every scene."""
+    for labelled in ("one view", "all round"):
+        fit = {}
+        for prior in (True, False):
+            det = CenterNetDetector(CenterNetConfig(box_views=31, size_prior=prior))
+            fit[prior] = []
+            for seed, space in zip(SEEDS, spaces, strict=True):
+                det.reset(seed)
+                det.prepare(space.views)
+                if labelled == "one view":
+                    view = next(v for v in range(30) if space.box(v) is not None)
+                    for _ in range(60):
+                        det.training_round(view, space.box(view))
+                else:
+                    train_orbit(det, space, 60)
+                fit[prior].append(subject_iou(det, space, range(30)))
+        assert all(a > b for a, b in zip(fit[True], fit[False], strict=True)), (labelled, fit)
 
 
 def test_replay_keeps_the_latest_event_of_each_recent_view() -> None:

@@ -54,7 +54,8 @@ from trainee.centernet import (
 )
 from trainee.detector import Detections, View
 from trainee.head_grad import loss_and_grads
-from trainee.weights import load_centernet
+from trainee.size_prior import SizePrior
+from trainee.weights import load_centernet, load_size_prior
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +86,12 @@ class CenterNetConfig:
     the subject turns: with one label, most views the trainee missed had a detection on the
     subject at an IoU of 0.3-0.5. The pretrained regression sizes whatever object a peak is
     on; from labels all round the orbit, learnt sizes beat it."""
+    size_prior: bool = True
+    """While sizes are held (``box_views``), draw the boxes with the base weights' size prior
+    (``trainee/size_prior.py``: the sizes read from each cell's 3x3 neighbourhood) instead of
+    the head's own pretrained box branch. With few labels, most misses were detections on the
+    subject drawn the wrong size, and the prior draws them closer to the truth. False: the
+    head's branch (the trainee before the prior; also weights files that lack one)."""
     replay_size: int = 30
     """Earlier views (``per_view``) or events (``recent``) remembered for replay."""
     replay_keep: str = "per_view"
@@ -168,15 +175,21 @@ class CenterNetDetector:
     def __init__(self, config: CenterNetConfig | None = None) -> None:
         self.config = config or CenterNetConfig()
         self.backbone, self.head = Backbone(), Head()
+        self.size_prior: SizePrior | None = None
         if self.config.weights != "random":
             path = None if self.config.weights == "builtin" else Path(self.config.weights)
             load_centernet(self.backbone, self.head, path)
+            if self.config.size_prior:
+                self.size_prior = load_size_prior(path)
+        elif self.config.size_prior:
+            self.size_prior = SizePrior().eval()
         self._base = (
             copy.deepcopy(self.backbone.state_dict()),
             copy.deepcopy(self.head.state_dict()),
         )
         self._views: np.ndarray | None = None
         self._features: torch.Tensor | None = None  # (N, h, w, C): the views as they are
+        self._prior_boxes: torch.Tensor | None = None  # (N, h, w, 4): the prior on them
         self._copy_features = torch.zeros(0)  # (N, copies, h, w, C): views and their copies
         self._matrices = np.zeros((0, 0, 2, 3))  # (N, copies, 2, 3): each copy's affine
         self.reset()
@@ -238,6 +251,7 @@ class CenterNetDetector:
         if views.ndim != 4 or views.shape[-1] != 3 or views.dtype != np.uint8:
             raise ValueError(f"views must be (N, H, W, 3) uint8, got {views.shape} {views.dtype}")
         self._views = views
+        self._prior_boxes = None
         if not self.cached:
             return
         n, k, aug = views.shape[0], self.config.copies, self.config.augment
@@ -254,6 +268,9 @@ class CenterNetDetector:
         self._copy_features = feats.view(n, k, *feats.shape[1:])
         self._features = self._copy_features[:, 0].contiguous()
         self._matrices = matrices
+        if self.size_prior is not None:  # frozen, on frozen features: once per episode
+            with torch.no_grad():
+                self._prior_boxes = self.size_prior(self._features)
 
     def _event(self, view: View, box: np.ndarray | None) -> _Event:
         """The inputs and per-copy labels of a training event on ``view`` labelled ``box``."""
@@ -295,7 +312,7 @@ class CenterNetDetector:
             [b for e in events for b in e.boxes],
             (image.shape[0] // STRIDE, image.shape[1] // STRIDE),
         )
-        learn_sizes = self._replay.boxed_views() >= self.config.box_views
+        learn_sizes = self._sizes_learnt()
         losses = []
         for _ in range(self.config.steps_per_round):
             if self.cached:  # the head alone: closed-form gradients, no autograd graph
@@ -308,6 +325,11 @@ class CenterNetDetector:
                 losses.append(float(loss.detach()))
             self._step(learn_sizes)
         return float(np.mean(losses))
+
+    def _sizes_learnt(self) -> bool:
+        """Whether the replay holds boxes on enough views (``box_views``) for online rounds to
+        train the box branch, and detection to use it."""
+        return self._replay.boxed_views() >= self.config.box_views
 
     def _step(self, learn_sizes: bool) -> None:
         """One Adam step; without ``learn_sizes`` the box branch keeps its weights (until the
@@ -328,9 +350,21 @@ class CenterNetDetector:
         if not items:
             return []
         with torch.inference_mode():
-            heat, reg = self.head(self._view_features(items))
+            features = self._view_features(items)
+            heat, reg = self.head(features)
+            if self.size_prior is not None and not self._sizes_learnt():
+                reg = self._prior(items, features)
             decoded = decode(heat, reg, self.config.top_k, threshold)
         return [Detections(b, s) for b, s in decoded]
+
+    def _prior(self, items: list[View], features: torch.Tensor) -> torch.Tensor:
+        """The size prior on ``features`` of ``items``, from the episode's cache where it can."""
+        assert self.size_prior is not None
+        cache = self._prior_boxes
+        if cache is not None and all(isinstance(v, int | np.integer) for v in items):
+            idx = [int(v) for v in items]
+            return cache if idx == list(range(len(cache))) else cache[idx]
+        return self.size_prior(features)
 
     def _view_features(self, items: list[View]) -> torch.Tensor:
         """Channels-last backbone features of views, from the cache where they are there."""

@@ -13,6 +13,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from trainee.size_prior import SizePrior
+
 BUILTIN = Path(__file__).parent / "weights" / "centernet.pt"
 FORMAT = "curiosity-centernet-1"
 
@@ -21,19 +23,21 @@ class WeightsError(ValueError):
     """A weights file that cannot be used; the message names the file and the problem."""
 
 
-def save_centernet(backbone: nn.Module, head: nn.Module, path: Path, meta: dict[str, Any]) -> Path:
+def save_centernet(
+    backbone: nn.Module,
+    head: nn.Module,
+    path: Path,
+    meta: dict[str, Any],
+    size_prior: SizePrior | None = None,
+) -> Path:
+    """Write the base weights atomically; the size prior is optional (older files lack it)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save(
-        {
-            "format": FORMAT,
-            "backbone": backbone.state_dict(),
-            "head": head.state_dict(),
-            "meta": meta,
-        },
-        tmp,
-    )
+    doc = {"format": FORMAT, "backbone": backbone.state_dict(), "head": head.state_dict()}
+    if size_prior is not None:
+        doc["size_prior"] = size_prior.state_dict()
+    torch.save({**doc, "meta": meta}, tmp)
     tmp.replace(path)
     return path
 
@@ -62,3 +66,21 @@ def load_centernet(backbone: nn.Module, head: nn.Module, path: Path | None = Non
         except (KeyError, RuntimeError) as exc:
             raise WeightsError(f"{path}: {name} weights do not fit the network ({exc})") from exc
     return dict(doc.get("meta", {}))
+
+
+def load_size_prior(path: Path | None = None) -> SizePrior:
+    """The size prior stored beside the base weights; its width is read from the file."""
+    path = BUILTIN if path is None else Path(path)
+    doc = read_checkpoint(path)
+    state = doc.get("size_prior")
+    if not isinstance(state, dict):
+        raise WeightsError(
+            f"{path}: no size prior in this weights file (fit one with `curiosity pretrain "
+            "--size-prior-only --out FILE`, or set CenterNetConfig.size_prior=False)"
+        )
+    try:
+        prior = SizePrior(hidden=int(state["layers.0.weight"].shape[0]))
+        prior.load_state_dict(state)
+    except (KeyError, RuntimeError, AttributeError) as exc:
+        raise WeightsError(f"{path}: size prior weights do not fit the network ({exc})") from exc
+    return prior.eval()
