@@ -49,9 +49,9 @@ class PretrainDataConfig:
     """The optimisation itself."""
     prior_scenes: int = 600
     """Scenes, after the pretraining scenes in the same seed range, whose object centres the
-    size prior is fitted on (0: no prior). 600 scenes are about 180,000 centres; the fitted
-    prior's error on 40 held-out scenes was the same at 300 and 600 (measured L1 0.50 per
-    target sum at 600)."""
+    size prior is fitted on (0: no prior). 600 scenes are about 180,000 centres. On 40
+    held-out scenes the subjects' boxes it draws at their centre cells had a mean IoU with
+    the truth of 0.793 when fitted on 300 scenes and 0.801 on 600."""
     size_prior: SizePriorConfig = field(default_factory=SizePriorConfig)
     """The size prior's fit."""
 

@@ -92,8 +92,13 @@ def parse_overrides(items: list[str]) -> dict[str, object]:
             raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with a CenterNetConfig field")
         kind = type(getattr(defaults, name))
         what = f"--set {item!r}: {name} is of type {kind.__name__}"
-        if kind not in (int, float, str):
+        if kind not in (int, float, str, bool):
             raise SystemExit(f"{what}, not settable here")
+        if kind is bool:
+            if value.lower() not in ("yes", "no", "true", "false"):
+                raise SystemExit(f"{what}: give yes or no")
+            out[name] = value.lower() in ("yes", "true")
+            continue
         try:
             out[name] = kind(value)
         except ValueError:

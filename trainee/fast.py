@@ -2,7 +2,8 @@
 
 ``fast`` is what makes agent training affordable. Its backbone is frozen at the pretrained
 weights, so the features of an episode's 30 views, and of a fixed set of augmented copies of each,
-are computed once in :meth:`CenterNetDetector.prepare`. A training round is then a few gradient
+are computed once in :meth:`CenterNetDetector.prepare`, and so is the size prior's box for
+every cell of every view (``trainee/size_prior.py``). A training round is then a few gradient
 steps of the light head on cached features, and AP over the whole exploration space is one head
 pass over 30 cached feature maps.
 
