@@ -168,5 +168,15 @@ def test_a_file_without_a_prior_is_named_and_can_get_one(tmp_path, base) -> None
     assert CenterNetDetector(CenterNetConfig(weights=str(old))).size_prior is not None
 
 
+def test_a_malformed_prior_is_named(tmp_path, base) -> None:
+    bad = tmp_path / "bad.pt"
+    save_centernet(base[0], base[1], bad, {}, SizePrior(hidden=8))
+    doc = torch.load(bad, weights_only=True)
+    doc["size_prior"]["layers.2.weight"] = torch.zeros(3, 3)  # not 8 x 8
+    torch.save(doc, bad)
+    with pytest.raises(WeightsError, match=r"bad\.pt: size prior weights do not fit"):
+        CenterNetDetector(CenterNetConfig(weights=str(bad)))
+
+
 def test_the_shipped_weights_carry_a_prior() -> None:
     assert load_size_prior(BUILTIN).hidden == SizePriorConfig().hidden
