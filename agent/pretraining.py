@@ -122,10 +122,11 @@ def run_size_prior(config: PretrainDataConfig, backbone: Backbone) -> tuple[Size
     the pretraining scenes. Scene by scene, so only the object centres stay in memory."""
     inputs, targets = [], []
     first = config.scenes
+    backbone.eval()
     for i in tqdm(range(first, first + config.prior_scenes), desc="render", unit="scene"):
         orbit = _render(config, i)
         boxes = [b[_labelled(config, b)] for b in orbit.object_boxes]
-        x, y = centre_samples(backbone.eval(), orbit.space.views, boxes)
+        x, y = centre_samples(backbone, orbit.space.views, boxes)
         inputs.append(x)
         targets.append(y)
     prior, summary = fit_size_prior(torch.cat(inputs), torch.cat(targets), config.size_prior)

@@ -130,6 +130,16 @@ def _view_pairs(rng: np.random.Generator, scenes: np.ndarray, n_pairs: int) -> n
     return np.concatenate(pairs)
 
 
+def cosine_schedule(
+    optimizer: torch.optim.Optimizer, steps: int
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """The learning rate from its peak down a half cosine to 5% of it over ``steps``: the
+    offline fits (pretraining and the size prior) end on small steps, not on zero."""
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * s / steps))
+    )
+
+
 def consistency_loss(
     embeddings: torch.Tensor, instances: torch.Tensor, temperature: float
 ) -> torch.Tensor:
@@ -166,9 +176,7 @@ def pretrain(data: PretrainData, config: PretrainConfig) -> tuple[Backbone, Head
     if views and len(np.unique(data.scenes)) < config.batch_size // 2:
         raise ValueError(f"the consistency loss needs {config.batch_size // 2} scenes per batch")
     optimizer = torch.optim.Adam(modules.parameters(), lr=config.lr)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * s / config.steps))
-    )
+    schedule = cosine_schedule(optimizer, config.steps)
     m, size = len(data.images), data.images.shape[1:3]
     grid = (size[0] // STRIDE, size[1] // STRIDE)
     history = []

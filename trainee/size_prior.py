@@ -20,7 +20,6 @@ offset within the cell), so it can stand in for the box branch in :func:`centern
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +29,7 @@ from torch import nn
 from tqdm import tqdm
 
 from trainee.centernet import FEATURES, STRIDE, Backbone, channels_last, make_targets, to_tensor
+from trainee.pretrain import cosine_schedule
 
 log = logging.getLogger(__name__)
 
@@ -114,9 +114,7 @@ def fit_size_prior(
     prior = SizePrior(config.hidden)
     generator = torch.Generator().manual_seed(config.seed)
     optimizer = torch.optim.Adam(prior.parameters(), lr=config.lr)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * s / config.steps))
-    )
+    schedule = cosine_schedule(optimizer, config.steps)
     before = _mean_l1(prior, inputs, targets)
     for _step in tqdm(range(config.steps), desc="size prior", unit="step", mininterval=2.0):
         idx = torch.randint(len(inputs), (config.batch_size,), generator=generator)
