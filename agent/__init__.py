@@ -1,7 +1,7 @@
-"""The curiosity agent: orbit geometry, the environment, policies, the DQN and evaluation."""
+"""The curiosity agent: the environment, the policies (baselines and the learned one), the
+recurrent DQN, its training and the evaluation harness.
 
-from gymnasium.envs.registration import register
-
-ENV_ID = "curiosity/Orbit-v0"
-
-register(id=ENV_ID, entry_point="agent.env:OrbitEnv")
+Importing the package loads nothing heavy: the flight runner imports the policies, the step
+rules and the observation encoder from here without Gymnasium or the simulator
+(``agent.env`` registers the environment when it is imported).
+"""

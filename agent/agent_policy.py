@@ -16,14 +16,13 @@ the state image does not show, so it lives here and not in the network's mask.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from agent.checkpoint import load_checkpoint, network_from_checkpoint
 from agent.dqn import SCALAR_INPUTS, LSTMState, QNetwork, allowed_actions
-from agent.env import LEFT, REQUEST, RIGHT
+from agent.steps import LEFT, REQUEST, RIGHT
 
 Observation = dict[str, np.ndarray]
 
@@ -81,7 +80,7 @@ class AgentPolicy:
             q, self._state = self.network(image, position, self._state, **scalars)
         return q[0, 0].numpy()
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+    def act(self, observation: Observation) -> int:
         q = self.q_values(observation)  # always: the LSTM must see every step
         allowed = allowed_actions(torch.from_numpy(observation["image"])).numpy()
         if self._asked_here and not self.repeat_asks:

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from agent.env import LEFT, REQUEST, RIGHT, STAY
 from agent.idle import idle_point
-from agent.orbit import OrbitConfig
-from agent.space import ExplorationSpace
+from agent.steps import LEFT, REQUEST, RIGHT, STAY
+from orbit.geometry import OrbitConfig
+from orbit.space import ExplorationSpace
 
 ACTION_NAMES = {STAY: "stay", REQUEST: "ask", LEFT: "left", RIGHT: "right"}
 
@@ -147,8 +147,8 @@ def scene_loader(config: dict[str, Any]) -> Callable[[dict[str, Any]], Explorati
     """``space_of`` for the results of ``curiosity evaluate`` run with ``config``: recorded scenes
     are loaded, simulated ones re-rendered from their seeds (cached: strategies share them)."""
     from agent.evaluate import check_scenes
-    from sitl.scene import render_space
-    from sitl.world import SceneConfig
+    from scenes.scene import render_space
+    from scenes.world import SceneConfig
 
     scene = SceneConfig(n_obs=tuple(config["n_obs"]), decoys=int(config["decoys"]))
     cache: dict[Any, ExplorationSpace] = {}

@@ -13,7 +13,6 @@ averages by decay (``agent.weight_average``; absent from files made before them)
 
 from __future__ import annotations
 
-import os
 import random
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ import numpy as np
 import torch
 
 from agent.dqn import CONV_FEATURES, QNetwork
+from orbit.durable import replacing
 
 FORMAT = "curiosity-dqn/1"
 POLICY_KEYS = ("format", "lstm_hidden", "network")
@@ -34,10 +34,8 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(state: dict[str, Any], path: Path) -> None:
     """``torch.save`` to a temporary file, then rename: a crash never leaves half a file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with replacing(Path(path)) as tmp:
+        torch.save(state, tmp)
 
 
 def load_checkpoint(path: Path, require: tuple[str, ...] = POLICY_KEYS) -> dict[str, Any]:

@@ -24,78 +24,16 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from agent.env import EnvConfig, OrbitEnv
-from agent.orbit import OrbitConfig
-from agent.policies import BASELINES, Policy, make_policy
-from agent.pretraining import SEED_OFFSET
+from agent.config import EvalConfig
+from agent.env import OrbitEnv
+from agent.oracle import OraclePolicy
+from agent.policies import Policy, make_policy
 from agent.report import format_table, write_results
-from sitl.world import SceneConfig
+from orbit.geometry import OrbitConfig
+from scenes.seeds import EPISODE_SEED_STRIDE
 
 log = logging.getLogger(__name__)
 
-EPISODE_SEED_STRIDE = 1000
-"""Episode ``i`` of evaluation seed ``s`` uses seed ``s * EPISODE_SEED_STRIDE + i``."""
-AGENT = "agent"
-"""Strategy name of the learned curiosity agent (needs ``checkpoint``)."""
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """One evaluation session; the defaults are the paper's simulation protocol."""
-
-    strategies: tuple[str, ...] = BASELINES
-    """Strategy names (``make_policy`` names, or ``"agent"``); results keep this order."""
-    episodes: int = 15
-    """Simulated episodes per strategy (paper: 15). Ignored when ``scenes`` is given."""
-    seed: int = 0
-    """Session seed: fixes every episode's scene, start view and trainee randomness."""
-    budget: int = 100
-    """Time budget T per episode (paper: 100 in simulation, 240 in the field)."""
-    n_obs: tuple[int, int] = (10, 15)
-    """Inclusive range of obstacles in simulated scenes (paper: 10-15)."""
-    decoys: int = 0
-    """Decoys (subject look-alikes) in simulated scenes."""
-    detector: str = "fast"
-    """Trainee detector, as in :class:`EnvConfig`."""
-    checkpoint: str | None = None
-    """Weights of the learned agent; required when ``"agent"`` is among the strategies."""
-    workers: int = 1
-    """Processes running (strategy, episode) jobs; 1 runs everything in this process."""
-    scenes: tuple[str, ...] = ()
-    """Recorded scene directories (COCO, see agent.coco); empty: simulated scenes."""
-    starts: int = 5
-    """Field protocol: each recorded scene is run from this many evenly spaced start views."""
-    max_steps: int | None = None
-    """Cap on all steps of an episode, timed or not; None: ``4 * budget``."""
-
-    def __post_init__(self) -> None:
-        if self.max_steps is None:
-            object.__setattr__(self, "max_steps", 4 * self.budget)
-        for name in ("episodes", "budget", "workers", "starts"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.strategies:
-            raise ValueError("strategies must not be empty")
-        if len(set(self.strategies)) != len(self.strategies):
-            raise ValueError(f"strategies repeat a name: {list(self.strategies)}")
-        # Episode seeds must not collide across sessions nor reach the pretraining scenes.
-        if self.episodes > EPISODE_SEED_STRIDE:
-            raise ValueError(f"episodes must be <= {EPISODE_SEED_STRIDE}, got {self.episodes}")
-        if not 0 <= self.seed < SEED_OFFSET // EPISODE_SEED_STRIDE - 1:
-            raise ValueError(
-                f"seed must be in [0, {SEED_OFFSET // EPISODE_SEED_STRIDE - 1}), got {self.seed}"
-            )
-        assert self.max_steps is not None
-        if self.max_steps < self.budget:
-            raise ValueError(f"max_steps ({self.max_steps}) must be >= budget ({self.budget})")
-
-    def env_config(self) -> EnvConfig:
-        """The environment every episode runs in (raises ValueError on a bad scene range)."""
-        assert self.max_steps is not None
-        scene = SceneConfig(n_obs=tuple(self.n_obs), decoys=self.decoys)
-        return EnvConfig(
-            scene=scene, budget=self.budget, max_steps=self.max_steps, detector=self.detector
-        )
 
 
 @dataclass(frozen=True)
@@ -171,13 +109,13 @@ def check_strategies(strategies: tuple[str, ...], checkpoint: str | None) -> Non
 
 
 def check_scenes(scenes: tuple[str, ...], n_views: int, size: int = 128) -> dict[str, Any]:
-    """Load recorded scenes (raises agent.coco.RecordingError, a ValueError, on a bad one).
+    """Load recorded scenes (raises orbit.coco.RecordingError, a ValueError, on a bad one).
 
-    Views are centre-cropped and resized to ``size`` square (agent.space.square_resized): a
+    Views are centre-cropped and resized to ``size`` square (orbit.space.square_resized): a
     surveyed orbit keeps its camera's native frames, the trainee wants the simulator's size.
     """
-    from agent.coco import RecordingError, read_space
-    from agent.space import square_resized
+    from orbit.coco import RecordingError, read_space
+    from orbit.space import square_resized
 
     spaces = {}
     for scene in scenes:
@@ -189,8 +127,11 @@ def check_scenes(scenes: tuple[str, ...], n_views: int, size: int = 128) -> dict
 
 
 def build_policy(name: str, env: OrbitEnv, checkpoint: str | None = None) -> Policy:
-    """A fresh policy for one episode; ``"agent"`` loads the learned agent from ``checkpoint``."""
-    return make_policy(name, env, checkpoint=checkpoint)
+    """A fresh policy for one episode; ``"agent"`` loads the learned agent from ``checkpoint``,
+    and the oracle looks ahead in ``env``."""
+    if name == "oracle":
+        return OraclePolicy(env)
+    return make_policy(name, checkpoint=checkpoint)
 
 
 def run_episode(
@@ -212,7 +153,7 @@ def run_episode(
     done, tracked = False, []
     while not done:
         tracked.append(info["tracked_box"] is not None)
-        observation, _, terminated, truncated, info = env.step(policy.act(observation, info))
+        observation, _, terminated, truncated, info = env.step(policy.act(observation))
         done = terminated or truncated
     return {
         "strategy": strategy,
@@ -369,8 +310,6 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
 
 
 __all__ = [
-    "AGENT",
-    "EvalConfig",
     "PlanItem",
     "add_imp_vs_random",
     "build_policy",

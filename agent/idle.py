@@ -5,7 +5,7 @@ runs out. With nothing tracked a move trains nothing and asks nothing, and a mov
 to a view whose detections have not changed since the drone left it, so the observations
 repeat. The only way out is an ask, and in the 60 simulated test episodes the agent never
 asked again after such a stretch (on the field recordings once in 2, without gaining AP;
-README, "What the agent does"). In simulation these moves cost only budget; in flight they
+docs/agent.md, learned behaviour). In simulation these moves cost only budget; in flight they
 cost battery. :class:`IdleWatch` recognises the pattern so that the mission runner can end
 the orbit early and the evaluation can report how often it happens.
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from agent.env import LEFT, RIGHT, STAY
+from agent.steps import LEFT, RIGHT, STAY
 
 
 @dataclass(frozen=True)

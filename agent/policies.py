@@ -1,8 +1,10 @@
 """Strategies for the curiosity environment, all behind one protocol.
 
-The evaluation harness knows only :class:`Policy`: the learned agent and every baseline act on
-the same observation (the 84x84x5 state and the position) and the same ``info``, which the
-environment builds from that state (tracked box, step). The paper's baselines (Section 5.3):
+The evaluation harness and the flight mission know only :class:`Policy`: the learned agent and
+every baseline act on the same observation (:mod:`agent.observation`), which the environment
+and the mission build alike. Nothing here imports the environment or the simulator, so a
+flight loads none of them; the oracle, which needs the environment, lives in
+:mod:`agent.oracle`. The paper's baselines (Section 5.3):
 
 - ``random``: a uniformly random action;
 - ``orbit``: ask, then keep moving right, training on the tracked box, and ask again whenever
@@ -31,10 +33,8 @@ from typing import Any, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from agent.env import LEFT, REQUEST, RIGHT, STAY, OrbitEnv, reward
-from trainee.metrics import average_precision
-
-Observation = dict[str, np.ndarray]
+from agent.observation import Observation
+from agent.steps import LEFT, REQUEST, RIGHT, STAY
 
 
 @runtime_checkable
@@ -45,7 +45,7 @@ class Policy(Protocol):
 
     def reset(self, seed: int | None = None) -> None: ...
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int: ...
+    def act(self, observation: Observation) -> int: ...
 
 
 def tracked(observation: Observation) -> bool:
@@ -59,7 +59,7 @@ class RandomPolicy:
     def reset(self, seed: int | None = None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+    def act(self, observation: Observation) -> int:
         return int(self._rng.integers(4))
 
 
@@ -72,7 +72,7 @@ class OrbitPolicy:
     def reset(self, seed: int | None = None) -> None:
         self._asked = False
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+    def act(self, observation: Observation) -> int:
         if tracked(observation) or self._asked:
             self._asked = False
             return RIGHT
@@ -92,7 +92,7 @@ class JumpPolicy:
     def reset(self, seed: int | None = None) -> None:
         self._moves = None  # None: nothing asked yet
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+    def act(self, observation: Observation) -> int:
         if self._moves is None or self._moves >= self.n:
             self._moves = 0
             return REQUEST
@@ -122,7 +122,7 @@ class AskStayPolicy:
         self._stayed = 0
         self._moves: int | None = None  # moves since the last ask; None: not asked yet
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+    def act(self, observation: Observation) -> int:
         is_tracked = tracked(observation)
         may_ask = self._moves is None or self._moves >= self.gap
         if not is_tracked and self._asked < self.asks and may_ask:
@@ -169,7 +169,7 @@ class HistogramPolicy:
     def reset(self, seed: int | None = None) -> None:
         self._reference: np.ndarray | None = None
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+    def act(self, observation: Observation) -> int:
         hist = colour_histogram(observation["image"])
         if self._reference is None or (
             cv2.compareHist(self._reference, hist, cv2.HISTCMP_CORREL) < self.threshold
@@ -207,7 +207,7 @@ class UncertaintyPolicy:
     def reset(self, seed: int | None = None) -> None:
         self._asked_here = False
 
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
+    def act(self, observation: Observation) -> int:
         if tracked(observation):
             self._asked_here = False
             return RIGHT
@@ -216,55 +216,6 @@ class UncertaintyPolicy:
             return REQUEST
         self._asked_here = False
         return RIGHT
-
-
-class OraclePolicy:
-    """Privileged look-ahead on a copy of the trainee: a reference ceiling, not a strategy.
-
-    It tries asking and moving on a snapshot of the trainee and keeps the better reward summed
-    over ``horizon`` steps. A label (asked, or the current track) is followed by the training
-    rounds a perfect tracker would give on the next views to the right, using their true boxes:
-    a one-step look-ahead is too myopic here, since a single round on a good box can lower AP
-    before the next rounds raise it. Without a label, moving is worth nothing. It reads the
-    ground truth and the trainee directly, which no deployable policy can.
-    """
-
-    name = "oracle"
-
-    def __init__(self, env: OrbitEnv, horizon: int = 3) -> None:
-        if horizon < 1:
-            raise ValueError(f"oracle horizon must be >= 1, got {horizon}")
-        self.env = env
-        self.horizon = horizon
-
-    def reset(self, seed: int | None = None) -> None:
-        pass
-
-    def _value(self, box: np.ndarray | None, requested: bool) -> float:
-        env = self.env
-        space, n = env.space, env.space.n_views
-        snapshot = env.detector.snapshot()
-        try:
-            total, ap = 0.0, env.ap
-            view, label = env.view, box
-            for step in range(self.horizon):
-                env.detector.training_round(view, label)
-                new = average_precision(env.detector.detect(range(n)), space.boxes)
-                total += reward(env.config, new - ap, requested and step == 0)
-                ap = new
-                view = env.config.orbit.neighbour(view, -1)
-                label = space.box(view)
-                if label is None:
-                    break
-            return total
-        finally:
-            env.detector.restore(snapshot)
-
-    def act(self, observation: Observation, info: dict[str, Any]) -> int:
-        env = self.env
-        ask = self._value(env.space.box(env.view), True)
-        move = self._value(env.tracked, False) if env.tracked is not None else 0.0
-        return REQUEST if ask > move else RIGHT
 
 
 BASELINES = ("random", "orbit", "jump7", "jump10", "hist0.2", "hist0.7", "uncertainty", "oracle")
@@ -282,9 +233,10 @@ def _agent_network(path: str) -> Any:
     return AgentPolicy.from_checkpoint(path).network
 
 
-def make_policy(name: str, env: OrbitEnv | None = None, checkpoint: str | None = None) -> Policy:
+def make_policy(name: str, checkpoint: str | None = None) -> Policy:
     """A policy by strategy name: random, orbit, jumpN, histT, askAstayKgapG, uncertainty,
-    oracle or agent (the learned agent, from ``checkpoint`` or the shipped weights)."""
+    or agent (the learned agent, from ``checkpoint`` or the shipped weights). The oracle looks
+    ahead in the environment, which builds it (:func:`agent.evaluate.build_policy`)."""
     if name == "agent":
         from agent.agent_policy import AgentPolicy
 
@@ -300,9 +252,7 @@ def make_policy(name: str, env: OrbitEnv | None = None, checkpoint: str | None =
     if name == "uncertainty":
         return UncertaintyPolicy()
     if name == "oracle":
-        if env is None:
-            raise ValueError("the oracle needs the environment it looks ahead in")
-        return OraclePolicy(env)
+        raise ValueError("the oracle looks ahead in the simulator: only evaluation builds it")
     if m := re.fullmatch(r"jump(\d+)", name):
         return JumpPolicy(int(m.group(1)))
     if m := re.fullmatch(r"ask(\d+)stay(\d+)gap(\d+)", name):

@@ -22,11 +22,12 @@ than the run (stays made, asks spent) reaches the loss. Another 2 KB a step at 2
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from orbit.durable import replacing
 
 IMAGE_SHAPE = (84, 84, 5)
 _ARRAYS = (
@@ -236,11 +237,8 @@ class SequenceReplay:
     def save(self, path: Path, extra: dict[str, np.ndarray] | None = None) -> None:
         """Write :meth:`state_dict` (plus ``extra`` arrays) to ``path`` with np.savez, atomically:
         a crash mid-write leaves the previous file in place."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
+        with replacing(Path(path)) as tmp, open(tmp, "wb") as f:
             np.savez(f, **self.state_dict(), **(extra or {}))
-        os.replace(tmp, path)
 
     def load(self, path: Path) -> dict[str, np.ndarray]:
         """Read a :meth:`save` file (never unpickling); returns the arrays for the caller's

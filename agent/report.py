@@ -6,11 +6,12 @@ without running an episode, and so that matplotlib loads only when something is 
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from pathlib import Path
 from typing import Any
+
+from orbit.durable import write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -93,9 +94,7 @@ def write_results(results: dict[str, Any], out_dir: Path) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / "results.json"
-    tmp = json_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=1, allow_nan=False))
-    tmp.replace(json_path)
+    write_json_atomic(json_path, results, indent=1, allow_nan=False)
     table_path = out_dir / "table.md"
     table_path.write_text(format_table(results))
     paths = [json_path, table_path, *write_plots(results, out_dir)]

@@ -13,10 +13,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agent.policies import Policy, make_policy
-from agent.training_support import SCENE_SEEDS
+from scenes.seeds import SCENE_SEEDS
 
 if TYPE_CHECKING:
-    from agent.train import TrainConfig
+    from agent.config import TrainConfig
 
 
 def epsilon_at(config: TrainConfig, episode: int) -> float:

@@ -31,7 +31,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -48,9 +48,9 @@ from agent.checkpoint import (
     restore_rng,
     save_checkpoint,
 )
+from agent.config import TrainConfig
 from agent.dqn import QNetwork, allowed_actions, masked, td_loss
-from agent.env import EnvConfig, OrbitEnv
-from agent.policies import make_policy
+from agent.env import OrbitEnv
 from agent.replay import SequenceReplay
 from agent.schedule import crossed, epsilon_at, guide_for, n_obs_at, reset_arguments
 from agent.train_log import TrainLog
@@ -63,173 +63,8 @@ from agent.training_support import (
     to_tensors,
 )
 from agent.weight_average import WeightAverages
-from sitl.world import SceneConfig
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run; the defaults fit about three hours on two CPU cores."""
-
-    episodes: int = 2000
-    """Training episodes in all (the paper used more than 14,000 scenes)."""
-    seed: int = 0
-    """Run seed: network init, exploration, replay sampling and every episode's scene."""
-    n_envs: int = 4
-    """Environments stepped together in this process; their actions come from one forward."""
-    gamma: float = 0.99
-    lr: float = 1e-4
-    """Adam learning rate."""
-    batch: int = 16
-    """Sequences per gradient update."""
-    seq_len: int = 16
-    """Steps per sequence; the first half only warms up the LSTM state (burn-in)."""
-    lstm_hidden: int = 256
-    stored_state: bool = True
-    """Replay keeps the acting LSTM state of every step and each sampled sequence starts from
-    it (R2D2, Kapturowski et al. 2019) instead of zeros. From zeros, nothing further back than
-    a sequence's own 16 steps can inform a value (an ask answered "not visible", stays made),
-    though the agent acts on whole episodes from one state. Runs from before this field had
-    it off (``training_support.ADDED_FIELDS``)."""
-    time_input: bool = True
-    """The network also reads the share of the time budget spent (``agent.dqn``; not in the
-    paper): with it the state is Markov for the finite budget, so "label a second view once
-    the first has had enough rounds" needs no counting in the LSTM. Off: the paper's inputs.
-    On by default since the shipped agent has it; runs from before this field had it off."""
-    coverage_input: bool = False
-    """The network also reads the label coverage (``agent.dqn``; not in the paper; needs
-    ``time_input``): how far the nearest view trained with a box is, which decides whether a
-    second label pays. With ``init_from`` a network without it starts with a zero weight on it,
-    so the run begins from that network's policy exactly."""
-    replay_steps: int = 30_000
-    """Replay capacity in steps (35 KB each: about 1 GB)."""
-    learning_starts: int = 2000
-    """Transitions in replay before the first update."""
-    train_every: int = 32
-    """Environment steps (over all environments) per gradient update. With batch 16 x 16 this
-    replays each step 8 times, as Atari DQN does (32 x 1 every 4 steps); an update costs about
-    200 ms on 2 cores, so every 8 steps made training 3x slower (20 against 60 steps/s)."""
-    target_update_every: int = 500
-    """Gradient updates between copies of the online network into the target network."""
-    max_grad_norm: float = 10.0
-    """Gradients are clipped to this global norm (stability with a recurrent network)."""
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.1
-    epsilon_fraction: float = 0.4
-    """Epsilon falls linearly from start to end over this fraction of the episodes, then stays."""
-    guides: tuple[str, ...] = ("ask2stay50gap10", "ask3stay30gap5")
-    """Rule strategies (``make_policy`` names such as ``ask2stay20gap10``) that play a share of
-    the training episodes in the agent's place; each guided episode draws one and plays it
-    without exploration noise (a random ask is one the rule never makes up for). Q-learning is
-    off-policy, so the learner values their sequences as well as its own: epsilon-greedy alone
-    almost never strings together an ask and the twenty stays that make it pay."""
-    guide_fraction: float = 0.25
-    """Share of the training episodes played by a guide (0: the paper's exploration alone).
-    The defaults, with ``time_input``, are the shipped agent's recipe."""
-    demo_weight: float = 0.0
-    """Weight of DQfD's large-margin loss on the guides' steps (Hester et al. 2018; 0: off, so
-    their episodes are plain off-policy data); DQfD uses 1. At 1 with the ask-and-stay rules
-    the agent learned only the rules' start, ask once and stay (README: guided training)."""
-    demo_margin: float = 0.8
-    """Margin by which the guide's action must lead the others' Q values (DQfD: 0.8)."""
-    init_from: str | None = None
-    """A checkpoint (or exported policy) whose network starts this run in place of a random
-    initialisation: a second training stage. The replay and optimizer start empty."""
-    curriculum: tuple[int, int] = (10, 20)
-    """Obstacle level at the first and the last episode, linear in between (paper: 10 -> 20)."""
-    curriculum_spread: int = 2
-    """Episode e draws n_obs uniformly from [level(e) - spread, level(e)] (at least 0): scenes
-    vary at each level, and the hardest scenes come only at the end."""
-    decoys: tuple[int, int] = (0, 0)
-    """Decoys (subject look-alikes) per training scene, drawn uniformly from this range per
-    episode; 0-0: the paper's scenes. The hard test set has 2, which a run trained on none
-    meets only there; two runs with 0-2 validated no better on it (README: decoys)."""
-    budget: int = 100
-    """Time budget T of each episode; the step cap is 4 T, as in evaluation."""
-    w_p: float = 0.8
-    """Weight of the learning reward against the asking penalty (paper: 0.8)."""
-    detector: str = "fast"
-    """Trainee detector (see EnvConfig)."""
-    fixed_scene: int | None = None
-    """Scene seed to train on in every episode, rendered once with ``curriculum[0]`` obstacles
-    (tests, debugging); None: a fresh scene each episode."""
-    eval_every: int = 100
-    """Episodes between evaluations on held-out scenes (0: never)."""
-    eval_episodes: int = 5
-    eval_seed: int = 900
-    """Evaluation session seed, as ``curiosity evaluate --seed``: scenes 1000 s + i."""
-    eval_n_obs: tuple[int, int] = (10, 15)
-    """Obstacles of the evaluation scenes (the paper's evaluation distribution)."""
-    averages: tuple[float, ...] = (0.998,)
-    """Decays of Polyak-averaged copies of the network kept beside it (``agent.weight_average``;
-    not in the paper); 0.998 averages over about the last 500 updates (150 episodes). They
-    never act or enter the targets, so they change nothing that is learned; they are snapshot
-    and can be exported (``curiosity export --average D``). Their snapshots validated more
-    evenly than the network's own (README: weight averaging). Empty: none."""
-    snapshot_every: int = 0
-    """Episodes between policy snapshots of the network and of each average, written to
-    ``DIR/snapshots/`` for validation after the run (0: none)."""
-    checkpoint_every: int = 50
-    """Episodes between checkpoints (one is always written at the end, and on Ctrl-C); each
-    rewrites the replay file too (about 1 GB when full)."""
-    threads: int = 2
-    """torch threads (the trainee and the agent share them)."""
-    rerun: bool = True
-    """Also log to a Rerun recording (train.rrd)."""
-
-    def __post_init__(self) -> None:
-        for name in (
-            "episodes",
-            "n_envs",
-            "batch",
-            "train_every",
-            "target_update_every",
-            "checkpoint_every",
-            "threads",
-            "eval_episodes",
-            "budget",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.seq_len < 2 or self.replay_steps < 4 * self.seq_len:
-            raise ValueError("need seq_len >= 2 and replay_steps >= 4 seq_len")
-        if not 0.0 <= self.epsilon_end <= self.epsilon_start <= 1.0:
-            raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
-        if not 0.0 < self.epsilon_fraction <= 1.0 or not 0.0 <= self.gamma <= 1.0:
-            raise ValueError("need 0 < epsilon_fraction <= 1 and 0 <= gamma <= 1")
-        if min(self.curriculum) < 0 or self.curriculum_spread < 0 or self.eval_every < 0:
-            raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
-        if self.coverage_input and not self.time_input:
-            raise ValueError("coverage_input needs time_input")
-        if self.decoys[0] > self.decoys[1]:
-            raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
-        for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run
-            SceneConfig(decoys=n)
-        if any(not 0.0 < d < 1.0 for d in self.averages):
-            raise ValueError(f"averages must be decays in (0, 1), got {self.averages}")
-        if self.snapshot_every < 0:
-            raise ValueError(f"snapshot_every must be >= 0, got {self.snapshot_every}")
-        if not 0.0 <= self.guide_fraction <= 1.0:
-            raise ValueError(f"guide_fraction must be in [0, 1], got {self.guide_fraction}")
-        if self.demo_weight < 0.0 or self.demo_margin < 0.0:
-            raise ValueError("demo_weight and demo_margin must be >= 0")
-        if self.guide_fraction > 0 and not self.guides:
-            raise ValueError("guides must name at least one strategy when guide_fraction > 0")
-        for name in self.guides:
-            if name in ("agent", "oracle"):
-                raise ValueError(f"guides must be rule strategies, got {name!r}")
-            make_policy(name)  # ValueError names an unknown strategy
-        object.__setattr__(self, "guides", tuple(str(v) for v in self.guides))
-        object.__setattr__(self, "averages", tuple(float(v) for v in self.averages))
-        object.__setattr__(self, "curriculum", tuple(int(v) for v in self.curriculum))
-        object.__setattr__(self, "decoys", tuple(int(v) for v in self.decoys))
-        object.__setattr__(self, "eval_n_obs", tuple(int(v) for v in self.eval_n_obs))
-
-    def env_config(self) -> EnvConfig:
-        return EnvConfig(
-            budget=self.budget, max_steps=4 * self.budget, w_p=self.w_p, detector=self.detector
-        )
 
 
 # Fields that may change on resume: they do not change what is learned.
@@ -344,7 +179,7 @@ def train(
         evaluator: Evaluator | None = None
         fixed_space = None
         if config.fixed_scene is not None:
-            from sitl.scene import render_space
+            from scenes.scene import render_space
 
             scene = replace(envs[0].config.scene, n_obs=(config.curriculum[0],) * 2)
             fixed_space = render_space(scene, config.fixed_scene)
@@ -417,7 +252,7 @@ def train(
                         if results[j] is not None:
                             continue  # this episode is over: it waits for the round's end
                         if guides[j] is not None:
-                            action = guides[j].act(obs[j], infos[j])
+                            action = guides[j].act(obs[j])
                         elif rng.random() < epsilon_at(config, e):
                             choices = torch.nonzero(allowed[j]).flatten().tolist()
                             action = choices[int(rng.integers(len(choices)))]
@@ -504,4 +339,4 @@ def train(
     return ckpt_path
 
 
-__all__ = ["RESUMABLE_CHANGES", "TrainConfig", "train"]
+__all__ = ["RESUMABLE_CHANGES", "train"]

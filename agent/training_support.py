@@ -23,12 +23,10 @@ from agent.env import OrbitEnv, reward
 from agent.replay import SequenceReplay
 
 if TYPE_CHECKING:
-    from agent.train import TrainConfig
+    from agent.config import TrainConfig
 
 log = logging.getLogger(__name__)
 
-SCENE_SEEDS = (1_000_000, 9_000_000)
-"""Training scene seeds: above ``curiosity evaluate``'s sessions 0-999, below pretraining's."""
 ADDED_FIELDS: dict[str, Any] = {
     "stored_state": False,
     "time_input": False,
@@ -186,7 +184,8 @@ class Evaluator:
     config.eval_seed`` runs them (same plan, same scenes, same start views)."""
 
     def __init__(self, config: TrainConfig) -> None:
-        from agent.evaluate import EvalConfig, plan_episodes
+        from agent.config import EvalConfig
+        from agent.evaluate import plan_episodes
 
         self.eval_config = EvalConfig(
             strategies=("agent",),
@@ -220,7 +219,6 @@ class Evaluator:
 
 __all__ = [
     "ADDED_FIELDS",
-    "SCENE_SEEDS",
     "Evaluator",
     "StopRequest",
     "checkpoint_state",

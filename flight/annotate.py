@@ -1,11 +1,11 @@
 """``curiosity annotate``: a person boxes the subject in every view of a recorded orbit.
 
-A survey flight writes its views with ``"annotated": false`` (agent/coco.py) because "no box"
+A survey flight writes its views with ``"annotated": false`` (orbit/coco.py) because "no box"
 must mean "the operator saw no subject", never "nobody looked yet". This asks the operator for
 each such view through the same :class:`flight.operator.OperatorChannel` the drone uses in
 flight (so the answer passes the same checks, and any operator client, the console or another,
 can answer), one view at a time, and records each answer the moment it arrives with
-:func:`agent.coco.set_annotation` (validated, atomic). An interrupted session loses nothing
+:func:`orbit.coco.set_annotation` (validated, atomic). An interrupted session loses nothing
 answered, and a rerun asks only for the views still unannotated.
 """
 
@@ -20,9 +20,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from agent.coco import RecordingError, read_document, set_annotation, unannotated
 from flight.console import Console, ConsoleConfig
 from flight.operator import OperatorChannel, OperatorConfig, OperatorTimeout
+from orbit.coco import RecordingError, read_document, set_annotation, unannotated
 
 log = logging.getLogger(__name__)
 

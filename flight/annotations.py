@@ -9,14 +9,14 @@ harmless::
     DIR/annotations/answers.jsonl                    2. one JSON line, flushed and fsynced: the
                                                         commit point; an answer is "accepted" once
                                                         its line is on disk
-    DIR/annotations/annotations.json                 3. COCO (as agent/coco.py writes scenes),
+    DIR/annotations/annotations.json                 3. COCO (as orbit/coco.py writes scenes),
                                                         rewritten atomically (temp, fsync, rename)
 
 A kill between 2 and 3 leaves annotations.json one answer behind; :meth:`AnnotationLog.recover`
 (called when a log is opened) rebuilds it from answers.jsonl, whose torn last line, if a kill
 cut one, is dropped: that answer had not been accepted. The image of every line exists because
 it was written first. DIR/annotations can be read as a scene directory (images relative to it),
-except that a view asked twice repeats an azimuth, which :func:`agent.coco.read_space` refuses.
+except that a view asked twice repeats an azimuth, which :func:`orbit.coco.read_space` refuses.
 """
 
 from __future__ import annotations
@@ -28,11 +28,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
-from agent.coco import CATEGORY, coco_annotation, fsync_dir, write_atomic
 from flight.operator import OperatorAnswer
+from orbit.coco import CATEGORY, coco_annotation
+from orbit.durable import append_line, write_atomic
+from orbit.jpeg import encode_image
 from trainee.boxes import validate_box, xywh_to_xyxy
 
 log = logging.getLogger(__name__)
@@ -84,10 +85,7 @@ class AnnotationLog:
                 raise ValueError("a visible answer needs a box")
             box = [round(float(v), 3) for v in validate_box(answer.box, width, height)]
         name = f"{IMAGE_DIR}/{int(answer.step)}_{answer.request_id}.{self.image_format}"
-        ok, buf = cv2.imencode(f".{self.image_format}", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise OSError(f"could not encode {name}")
-        write_atomic(self.root / name, buf.tobytes())  # 1. the view
+        write_atomic(self.root / name, encode_image(image, self.image_format))  # 1. the view
         entry = {
             "version": 1,
             "request_id": answer.request_id,
@@ -109,14 +107,7 @@ class AnnotationLog:
         return entry
 
     def _append_line(self, entry: dict[str, Any]) -> None:
-        line = json.dumps(entry, allow_nan=False) + "\n"
-        new_file = not self.answers_path.exists()
-        with self.answers_path.open("a", encoding="utf-8") as f:
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
-        if new_file:
-            fsync_dir(self.root)
+        append_line(self.answers_path, json.dumps(entry, allow_nan=False))
 
     def coco_document(self) -> dict[str, Any]:
         """COCO of all entries: one image per answer, a "subject" box for each visible one."""

@@ -25,6 +25,8 @@ from urllib.parse import urlsplit
 import cv2
 import numpy as np
 
+from orbit.jpeg import encode_jpeg
+
 log = logging.getLogger(__name__)
 
 _N = TypeVar("_N", int, float)
@@ -60,11 +62,7 @@ class Frame:
         """The JPEG of this frame: the received bytes, or a fresh encoding of raw pixels."""
         if self.jpeg is not None:
             return self.jpeg
-        bgr = cv2.cvtColor(self.image, cv2.COLOR_RGB2BGR)
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
-        if not ok:
-            raise ValueError("JPEG encoding failed")
-        return buf.tobytes()
+        return encode_jpeg(self.image, quality)
 
 
 def decode_jpeg(data: bytes) -> np.ndarray | None:

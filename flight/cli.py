@@ -13,49 +13,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from agent.idle import IdleConfig
+from flight.vehicle_args import add_vehicle_arguments, orbit_and_fence, sitl_endpoints
+from orbit.cli_args import host_port
+
 log = logging.getLogger(__name__)
 
 
-def _subject(text: str) -> tuple[float, float, float]:
-    try:
-        lat, lon, alt = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT_AMSL, got {text!r}") from None
-    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-        raise argparse.ArgumentTypeError(f"latitude/longitude out of range in {text!r}")
-    return lat, lon, alt
-
-
-def _host_port(text: str) -> tuple[str, int]:
-    host, _, port = text.removeprefix("mqtt://").rpartition(":")
-    try:
-        return host or "127.0.0.1", int(port)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
-
-
-def add_vehicle_arguments(p: argparse.ArgumentParser, what: str) -> None:
-    """Options ``fly`` and ``survey`` share: the simulator, the vehicle, its camera, the orbit
-    and the geofence (``what`` names the command's job in the help texts)."""
-    p.add_argument("--sitl", action="store_true", help=f"start the simulator and {what} it")
-    p.add_argument("--seed", type=int, default=0, help="SITL scene seed")
-    p.add_argument("--clock-rate", type=float, default=5.0, help="SITL sim seconds per wall s")
-    p.add_argument("--connect", help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
-    p.add_argument("--subject", type=_subject, help="orbit centre LAT,LON,ALT_AMSL")
-    p.add_argument("--camera", help="MJPEG URL (http://), RTSP URL, video file or USB index")
-    p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
-    p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
-    p.add_argument("--max-radius", type=float, default=300.0, help="geofence radius from home")
-    p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "fly",
-        help="fly the curiosity orbit mission (MAVSDK), or a full SITL demo with --sitl",
-        description="Orbit the subject, train the onboard detector in flight and ask the "
-        "operator over MQTT when the policy says so; logs to DIR/flight.rrd and "
-        "DIR/summary.json. With --sitl, starts the simulator and a broker on loopback.",
+def add_fly_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Orbit the subject, train the onboard detector in flight and ask the operator over "
+        "MQTT when the policy says so; logs to DIR/flight.rrd and DIR/summary.json. With "
+        "--sitl, starts the simulator and a broker on loopback."
     )
     add_vehicle_arguments(p, "fly")
     p.add_argument(
@@ -75,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="V1,V2",
         help="with --sitl: malformed replies the simulated operator sends first",
     )
-    p.add_argument("--mqtt", type=_host_port, help="operator broker HOST:PORT")
+    p.add_argument("--mqtt", type=host_port, help="operator broker HOST:PORT")
     p.add_argument("--mqtt-user", default=None)
     p.add_argument("--mqtt-password", default=None)
     p.add_argument("--mqtt-ca", default=None, help="CA file: use TLS")
@@ -97,8 +66,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=12, help="agent steps T")
     p.add_argument("--policy", default="orbit", help="agent|orbit|jumpN|random|histT|uncertainty")
     p.add_argument("--checkpoint", default=None, help="agent checkpoint")
-    from agent.idle import IdleConfig
-
     p.add_argument(
         "--stop-when-idle",
         type=int,
@@ -110,14 +77,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", default="fast", help="fast|naive|ssd300")
     p.add_argument("--eval-space", type=Path, default=None, help="exploration space for AP")
     p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.set_defaults(run=run_fly, subparser=p)
-    from flight.survey_cli import register_survey
-
-    register_survey(sub)
 
 
 def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
-    from agent.idle import IdleConfig
     from flight.mission import MissionConfig
     from flight.operator import OperatorConfig
 
@@ -150,23 +112,6 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
     )
     values.update(overrides)
     return MissionConfig(**values)
-
-
-def sitl_endpoints(info: dict) -> dict[str, Any]:
-    """Vehicle URL, camera URL and subject of a running ``curiosity sitl``, from the JSON line
-    it printed: what a flight against it needs instead of --connect, --camera and --subject."""
-    return {"connect": info["mavlink"], "camera": info["camera"], "subject": tuple(info["subject"])}
-
-
-def orbit_and_fence(args: argparse.Namespace) -> dict[str, Any]:
-    """The orbit (--standoff, --elevation) and geofence (--max-radius, --max-altitude)."""
-    from agent.orbit import OrbitConfig
-    from flight.geofence import Geofence
-
-    return {
-        "orbit": OrbitConfig(distance_m=args.standoff, elevation_deg=args.elevation),
-        "fence": Geofence(max_radius_m=args.max_radius, max_altitude_m=args.max_altitude),
-    }
 
 
 def sitl_mission_config(args: argparse.Namespace, info: dict, **overrides: Any) -> Any:
@@ -242,8 +187,6 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             parser.error("--console without --sitl needs --mqtt (the broker to serve)")
     if args.console is not None and not 0 <= args.console <= 65535:
         parser.error(f"--console must be a port number, got {args.console}")
-    from agent.idle import IdleConfig
-
     try:
         if args.stop_when_idle is not None:
             IdleConfig(moves=args.stop_when_idle)
@@ -272,4 +215,4 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
-__all__ = ["fly", "fly_sitl", "mission_config", "register"]
+__all__ = ["add_fly_arguments", "fly", "fly_sitl", "mission_config", "run_fly"]

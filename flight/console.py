@@ -7,8 +7,8 @@ The drone and the operator share only MQTT (docs/operator_protocol.md); a person
 
 * forwards every request and status message to every open page, and keeps the requests still
   waiting so that a page opened late (or reloaded) gets the whole queue;
-* checks each answer a page sends with the drone's own rules (:func:`flight.protocol.parse_reply`
-  and :func:`flight.protocol.reply_box`), so a person learns at once why an answer was refused
+* checks each answer a page sends with the drone's own rules (:func:`orbit.protocol.parse_reply`
+  and :func:`orbit.protocol.reply_box`), so a person learns at once why an answer was refused
   instead of the drone dropping it silently, then publishes it on ``<prefix>reply``. An answer
   that was refused or could not be published stays in the queue: nothing is lost.
 
@@ -42,7 +42,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from flight.operator import OperatorConfig
-from flight.protocol import PROTOCOL_VERSION, REJECT_UNKNOWN, ReplyError, parse_reply, reply_box
+from orbit.protocol import PROTOCOL_VERSION, REJECT_UNKNOWN, ReplyError, parse_reply, reply_box
 
 log = logging.getLogger(__name__)
 

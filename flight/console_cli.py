@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from flight.cli import _host_port
+from orbit.cli_args import host_port, port
 
 if TYPE_CHECKING:  # heavy imports stay inside the commands (``curiosity --help`` is instant)
     from flight.console import ConsoleConfig
@@ -17,50 +17,36 @@ if TYPE_CHECKING:  # heavy imports stay inside the commands (``curiosity --help`
 log = logging.getLogger(__name__)
 
 
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in [0, 65535] (0: any free), got {port}")
-    return port
-
-
 def _broker_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mqtt-user", default=None)
     p.add_argument("--mqtt-password", default=None)
     p.add_argument("--mqtt-ca", default=None, help="CA file: use TLS")
     p.add_argument("--host", default="127.0.0.1", help="HTTP bind address of the console")
-    p.add_argument("--port", type=_port, default=8080, help="HTTP port of the console (0: any)")
+    p.add_argument("--port", type=port, default=8080, help="HTTP port of the console (0: any)")
     p.add_argument("--operator-name", default="console", help="who answers, for the log")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "console",
-        help="serve the operator console: answer the drone's box requests in a browser",
-        description="Serve a web page that shows the drone's box requests and its current view "
-        "with the trainee's detections, and publishes the operator's answers over MQTT.",
+def add_console_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Serve a web page that shows the drone's box requests and its current view with the "
+        "trainee's detections, and publishes the operator's answers over MQTT."
     )
-    p.add_argument("--mqtt", type=_host_port, required=True, help="broker HOST:PORT")
+    p.add_argument("--mqtt", type=host_port, required=True, help="broker HOST:PORT")
     p.add_argument("--mission-id", required=True, help="the mission's topic namespace")
     _broker_args(p)
-    p.set_defaults(run=run_console, subparser=p)
 
-    p = sub.add_parser(
-        "annotate",
-        help="box the subject in each unannotated view of a recorded scene directory",
-        description="Ask the operator, through the console, for every view of DIR still marked "
-        "unannotated, and record each answer at once (a rerun skips answered views). Without "
-        "--mqtt it starts an embedded broker; it exits when every view is answered.",
+
+def add_annotate_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Ask the operator, through the console, for every view of DIR still marked unannotated, "
+        "and record each answer at once (a rerun skips answered views). Without --mqtt it "
+        "starts an embedded broker; it exits when every view is answered."
     )
-    p.add_argument("directory", type=Path, metavar="DIR", help="scene directory (agent.coco)")
-    p.add_argument("--mqtt", type=_host_port, default=None, help="broker HOST:PORT")
+    p.add_argument("directory", type=Path, metavar="DIR", help="scene directory (orbit.coco)")
+    p.add_argument("--mqtt", type=host_port, default=None, help="broker HOST:PORT")
     p.add_argument("--mission-id", default="annotate", help="topic namespace")
     p.add_argument("--no-console", action="store_true", help="answer from a console run elsewhere")
     _broker_args(p)
-    p.set_defaults(run=run_annotate, subparser=p)
 
 
 def _operator(args: argparse.Namespace) -> OperatorConfig:
@@ -103,9 +89,9 @@ def run_console(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
 
 
 def run_annotate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from agent.coco import RecordingError
     from flight.annotate import annotate_with_console
     from flight.operator import OperatorError
+    from orbit.coco import RecordingError
 
     if not (args.directory / "annotations.json").is_file():
         parser.error(f"{args.directory} is not a scene directory (no annotations.json)")

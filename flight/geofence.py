@@ -1,6 +1,6 @@
 """Orbit geometry on the Earth and the pre-flight geofence.
 
-The orbit (agent.orbit) is defined in a local ENU frame centred on the subject; here its points
+The orbit (orbit.geometry) is defined in a local ENU frame centred on the subject; here its points
 become geodetic waypoints with pymap3d, and the geofence checks every point against a maximum
 horizontal distance and height from home before the vehicle is armed.
 """
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
-from agent.orbit import OrbitConfig
+from orbit.geometry import OrbitConfig
 
 log = logging.getLogger(__name__)
 

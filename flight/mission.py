@@ -2,16 +2,17 @@
 
 Linear steps, each awaited with a timeout: connect and wait for health, check the geofence, arm,
 take off, fly to the first orbit point (yaw at the subject, gimbal at -theta); then per step grab
-a fresh frame, build the agent's state, choose an action and execute it (a move flies to the
-neighbouring orbit point while the previous view's training round runs in a worker thread; a
-request asks the operator over MQTT; stay trains), update the tracker, log everything. At the
-end, and from a ``finally`` on any error, Ctrl-C or lost link: hold, return and land.
+a fresh frame, build the agent's state (:mod:`agent.observation`), choose an action and carry out
+its plan under Algorithm 1's rules (:mod:`agent.steps`, the environment's own): a move flies to
+the neighbouring orbit point while the previous view's training round runs in a worker thread; a
+request asks the operator over MQTT; a stay trains on the tracked box. Then the tracker follows
+into the next frame and everything is logged. At the end, and from a ``finally`` on any error,
+Ctrl-C or lost link: hold, return and land.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
 import time
@@ -23,25 +24,20 @@ from typing import Any
 import cv2
 import numpy as np
 
-from agent.env import (
-    ACTION_NAMES,
-    AGENT_SIZE,
-    LEFT,
-    REQUEST,
-    RIGHT,
-    STAY,
-    draw_state,
-    observation,
-)
 from agent.idle import IdleConfig, IdleWatch
-from agent.orbit import OrbitConfig
+from agent.observation import Observation, draw_state, observation
+from agent.steps import ACTION_NAMES, STAY, StepPlan, StepRules
 from flight import recording
 from flight.annotations import AnnotationLog
-from flight.camera import CameraSource, camera_source
+from flight.camera import CameraSource, Frame, camera_source
 from flight.geofence import Geofence, GeoOrbit, check_geofence
 from flight.operator import OperatorChannel, OperatorConfig, OperatorError, OperatorTimeout
 from flight.runtime import Timings, ctrl_c
 from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
+from orbit.coco import read_space
+from orbit.durable import write_json_atomic
+from orbit.geometry import OrbitConfig
+from orbit.space import AGENT_SIZE, ExplorationSpace
 from trainee.detector import DETECTION_THRESHOLD, Detections
 
 log = logging.getLogger(__name__)
@@ -69,7 +65,7 @@ class MissionConfig:
     operator: OperatorConfig | None = None
     """None: no operator; requests then count as unanswered."""
     eval_space: Path | None = None
-    """An exploration space (agent.coco) of this orbit: gives ground truth and AP to the log."""
+    """An exploration space (orbit.coco) of this orbit: gives ground truth and AP to the log."""
     fence: Geofence = field(default_factory=Geofence)
     idle: IdleConfig | None = None
     """When the policy counts as idle (back-and-forth moves with nothing tracked), which ends
@@ -112,16 +108,12 @@ class Mission:
         self.detector = make_detector(config.detector)
         self.detector.reset(seed=0)
         self.tracker = Tracker()
+        self.rules = StepRules(config.orbit, self.detector, self.tracker)
+        self.rules.reset(config.start_view)
         self.geo = GeoOrbit(*config.subject, config.orbit)
-        self.space = None
+        self.space: ExplorationSpace | None = None
         if config.eval_space is not None:
-            from agent.coco import read_space
-
             self.space = read_space(config.eval_space)
-        self.view = config.start_view % config.orbit.n_views
-        self.tracked: np.ndarray | None = None
-        self.boxed: set[int] = set()
-        """Views trained on with a box, for the observation's label coverage."""
         self.timings = Timings()
         self.actions: list[str] = []
         self.visited: list[dict[str, float]] = []
@@ -135,19 +127,39 @@ class Mission:
         self.idle_at: int | None = None
         """The step after which the policy was idle and the orbit ended; None: it never was."""
         self._action = STAY
+        self._prev_view = self.view
+        """The view the current step started at, and what was tracked there (for its log)."""
+        self._prev_tracked: np.ndarray | None = None
+        self.final: dict[str, Any] | None = None
+        """The vehicle's last known state: armed, landed."""
+        self.rejected: list[tuple[str, str]] = []
+        """Operator replies the channel refused: (reason, excerpt)."""
         self.rec: Any = None
         self.annotations: AnnotationLog | None = None
 
+    @property
+    def view(self) -> int:
+        return self.rules.view
+
+    @property
+    def tracked(self) -> np.ndarray | None:
+        return self.rules.tracked
+
+    @property
+    def boxed(self) -> set[int]:
+        """Views trained on with a box, for the observation's label coverage."""
+        return self.rules.boxed
+
     # --- helpers ---
 
-    def _arrived(self, step: int, pose: Pose) -> None:
-        """Record where the vehicle reached view ``self.view``, in the subject's frame."""
+    def _arrived(self, step: int, view: int, pose: Pose) -> None:
+        """Record where the vehicle reached ``view``, in the subject's frame."""
         e, n, u = self.geo.to_enu(pose.lat_deg, pose.lon_deg, pose.alt_amsl_m)
         bearing = self.geo.bearing_to_subject_deg(pose.lat_deg, pose.lon_deg)
         self.visited.append(
             {
                 "step": step,
-                "view": self.view,
+                "view": view,
                 "east_m": float(e),
                 "north_m": float(n),
                 "radius_m": float(math.hypot(e, n)),
@@ -157,12 +169,11 @@ class Mission:
             }
         )
 
-    async def _train(self, view: int, image: np.ndarray, box: np.ndarray | None) -> None:
+    async def _train(self, image: np.ndarray, box: np.ndarray | None) -> None:
+        """A stay's or a move's training round on the tracked box, in a worker thread."""
         with self.timings.phase("training"):
-            await asyncio.to_thread(self.detector.training_round, image, box)
+            await asyncio.to_thread(self.rules.train, image, box)
         self.training_rounds += 1
-        if box is not None:
-            self.boxed.add(view)
 
     async def _evaluate(self) -> None:
         if self.space is None:
@@ -175,28 +186,17 @@ class Mission:
         self.ap = float(average_precision(dets, self.space.boxes))
         self.ap_history.append(self.ap)
 
-    def _state(self, image: np.ndarray, dets: Detections, step: int) -> dict[str, np.ndarray]:
+    def _state(self, image: np.ndarray, dets: Detections) -> Observation:
         """The agent's observation, as the environment builds it; the mission's steps are its
         time budget."""
         view84 = cv2.resize(image, (AGENT_SIZE, AGENT_SIZE), interpolation=cv2.INTER_AREA)
         state = draw_state(view84, self.tracked, dets, AGENT_SIZE / image.shape[1])
-        return observation(state, self.config.orbit, self.view, step, self.config.steps, self.boxed)
-
-    def _info(self, step: int, trained: bool) -> dict[str, Any]:
-        return {
-            "P": self.ap if self.ap is not None else 0.0,
-            "u": 0,
-            "sum_u": self.requests,
-            "tracked_box": None if self.tracked is None else self.tracked.copy(),
-            "trained": trained,
-            "view": self.view,
-            "time": step,
-            "steps": step,
-        }
+        cfg = self.config
+        return observation(state, cfg.orbit, self.view, self.rules.time, cfg.steps, self.boxed)
 
     # --- the flight ---
 
-    async def _ask(self, channel: OperatorChannel | None, step: int, frame: Any) -> None:
+    async def _ask(self, channel: OperatorChannel | None, step: int, frame: Frame) -> None:
         """A request: the operator's box (or "not visible") trains the detector and the tracker."""
         self.requests += 1
         if channel is None:
@@ -222,24 +222,19 @@ class Mission:
             step,
             f"operator: visible={answer.visible} box={answer.box} in {answer.latency_s:.2f} s",
         )
-        await self._train(self.view, frame.image, answer.box)
-        if answer.box is None:
-            self.tracker.reset()
-        else:
-            self.tracker.init(frame.image, answer.box)
-        self.tracked = None if answer.box is None else np.asarray(answer.box, dtype=np.float64)
+        with self.timings.phase("training"):
+            await asyncio.to_thread(self.rules.answer, frame.image, frame.image, answer.box)
+        self.training_rounds += 1
 
-    async def _move(self, link: VehicleLink, step: int, action: int, frame: Any) -> None:
-        """Fly to the neighbouring view; the previous view's training round runs meanwhile."""
-        left = self.view
-        self.view = self.config.orbit.neighbour(self.view, 1 if action == LEFT else -1)
-        wp = self.geo.waypoint(self.view)
+    async def _move(self, link: VehicleLink, step: int, plan: StepPlan, frame: Frame) -> None:
+        """Fly to the neighbouring view; the view being left trains meanwhile, if tracked."""
+        wp = self.geo.waypoint(plan.next_view)
         async with asyncio.TaskGroup() as tg:
-            if self.tracked is not None:
-                tg.create_task(self._train(left, frame.image, self.tracked))
+            if plan.box is not None:
+                tg.create_task(self._train(frame.image, plan.box))
             with self.timings.phase("moving"):
                 pose = await link.goto_and_wait(wp)
-        self._arrived(step, pose)
+        self._arrived(step, plan.next_view, pose)
 
     async def _step(
         self,
@@ -247,8 +242,8 @@ class Mission:
         cam: CameraSource,
         channel: OperatorChannel | None,
         step: int,
-        frame: Any,
-    ) -> Any:
+        frame: Frame,
+    ) -> Frame:
         cfg, t = self.config, self.timings
         with t.phase("detection"):
             dets = (await asyncio.to_thread(self.detector.detect, [frame.image]))[0]
@@ -259,33 +254,30 @@ class Mission:
             with t.phase("status"):
                 await channel.publish_status(frame.image, step, az, shown, ap=self.ap, **done)
         with t.phase("decision"):
-            action = int(
-                self.policy.act(self._state(frame.image, shown, step), self._info(step, False))
-            )
+            action = int(self.policy.act(self._state(frame.image, shown)))
         self.actions.append(ACTION_NAMES[action])
         self._action = action
+        plan = self.rules.plan(action)
         trained_before = self.training_rounds
-        if action == REQUEST:
+        if plan.asks:
             await self._ask(channel, step, frame)
-        elif action in (LEFT, RIGHT):
-            await self._move(link, step, action, frame)
-        elif action == STAY and self.tracked is not None:
-            await self._train(self.view, frame.image, self.tracked)
-        trained = self.training_rounds > trained_before
-        if trained:
+        elif plan.moves:
+            await self._move(link, step, plan, frame)
+        elif plan.box is not None:
+            await self._train(frame.image, plan.box)
+        if self.training_rounds > trained_before:
             await self._evaluate()
         with t.phase("frame_grab"):
             nxt = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
         with t.phase("tracker"):
-            box = self.tracker.update(nxt.image)
-            self.tracked = None if box is None else np.asarray(box, dtype=np.float64)
+            self.rules.finish(plan, nxt.image)
         with t.phase("logging"):
             self._log_step(link, step, frame, dets, action)
         self.completed_steps = step + 1
         return nxt
 
     def _log_step(
-        self, link: VehicleLink, step: int, frame: Any, dets: Detections, action: int
+        self, link: VehicleLink, step: int, frame: Frame, dets: Detections, action: int
     ) -> None:
         rec, h, w = self.rec, *frame.image.shape[:2]
         gt = None if self.space is None else self.space.box(self._prev_view)
@@ -321,7 +313,7 @@ class Mission:
         await link.set_gimbal_pitch(cfg.orbit.gimbal_pitch_deg)
         with self.timings.phase("transit"):  # to the first orbit point, not an agent step
             pose = await link.goto_and_wait(self.geo.waypoint(self.view))
-        self._arrived(-1, pose)
+        self._arrived(-1, self.view, pose)
         await self._evaluate()
         async with camera_source(cfg.camera) as cam:
             frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
@@ -382,7 +374,6 @@ class Mission:
         self.annotations = AnnotationLog(cfg.out)  # DIR/annotations/
         ring = [self.geo.enu(v) for v in range(cfg.orbit.n_views)]
         recording.log_orbit(self.rec, ring, [0.0, 0.0, 0.0])
-        self._prev_view, self._prev_tracked = self.view, None
         try:
             if cfg.operator is None:
                 await self._with_link(None)
@@ -410,7 +401,7 @@ class Mission:
             "interactions": self.requests,
             "requests": self.requests,
             "accepted_replies": self.accepted,
-            "rejected_replies": [list(r) for r in getattr(self, "rejected", [])],
+            "rejected_replies": [list(r) for r in self.rejected],
             "training_rounds": self.training_rounds,
             "boxed_views": sorted(self.boxed),
             "ap": self.ap_history,
@@ -418,13 +409,11 @@ class Mission:
             "timings": self.timings.summary(),
             "faults": self.faults,
             "safe_state": self.safe_state,
-            "final": getattr(self, "final", None),
+            "final": self.final,
             "fence": asdict(self.config.fence),
         }
 
     def write_summary(self) -> Path:
         path = self.config.out / "summary.json"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.summary(), indent=2, default=str))
-        tmp.replace(path)
+        write_json_atomic(path, self.summary(), indent=2, default=str)
         return path

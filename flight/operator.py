@@ -31,7 +31,8 @@ from typing import Any, Self
 import aiomqtt
 import numpy as np
 
-from flight.protocol import (  # noqa: F401 - the protocol's names stay importable from here
+from orbit.jpeg import encode_jpeg
+from orbit.protocol import (  # noqa: F401 - the protocol's names stay importable from here
     PROTOCOL_VERSION,
     REJECT_BOX,
     REJECT_DUPLICATE,
@@ -40,7 +41,6 @@ from flight.protocol import (  # noqa: F401 - the protocol's names stay importab
     REJECT_LATE,
     REJECT_UNKNOWN,
     ReplyError,
-    encode_jpeg,
     parse_reply,
     reply_box,
     status_message,

@@ -10,7 +10,7 @@ timeout, and a ``finally`` that brings the vehicle to a safe state whatever happ
 3. arm, take off, point the gimbal at -theta;
 4. per view: fly to the orbit point (nose at the subject), set the gimbal, let the vehicle and
    gimbal settle, take the first frame received after that, and record where the vehicle was;
-5. write the orbit as a scene directory (agent.coco) with every view ``annotated: false``, so
+5. write the orbit as a scene directory (orbit.coco) with every view ``annotated: false``, so
    that nobody mistakes "not yet looked at" for "no subject" before the operator has answered;
 6. return and land.
 
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import math
 import time
@@ -36,12 +35,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from agent.coco import ANNOTATIONS, write_space
-from agent.orbit import OrbitConfig
-from agent.space import ExplorationSpace
 from flight.camera import CameraSource, Frame, camera_source
 from flight.geofence import Geofence, GeoOrbit, Waypoint, check_geofence
 from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
+from orbit.coco import ANNOTATIONS, write_space
+from orbit.durable import write_json_atomic
+from orbit.geometry import OrbitConfig
+from orbit.space import ExplorationSpace
 
 log = logging.getLogger(__name__)
 
@@ -287,9 +287,7 @@ async def survey(config: SurveyConfig) -> dict[str, Any]:
         raise
     finally:
         summary = {**state.summary(), "wall_s": round(time.perf_counter() - t0, 3)}
-        tmp = out / (SUMMARY + ".tmp")
-        tmp.write_text(json.dumps(summary, indent=1, default=str))
-        tmp.replace(out / SUMMARY)
+        write_json_atomic(out / SUMMARY, summary, indent=1, default=str)
     return summary
 
 

@@ -1,8 +1,8 @@
 """``curiosity survey``: record the orbit once, against a vehicle or against a SITL it starts.
 
-Registered by flight/cli.py next to ``fly``, whose argument parsers it shares; kept in its own
-module so that the two commands' code can change independently. Heavy imports (MAVSDK, OpenCV)
-stay inside the command, so ``--help`` and argument errors are instant.
+It shares its vehicle, orbit and geofence options with ``fly`` (:mod:`flight.vehicle_args`).
+Heavy imports (MAVSDK, OpenCV) stay inside the command, so ``--help`` and argument errors are
+instant.
 """
 
 from __future__ import annotations
@@ -14,26 +14,23 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from flight.cli import add_vehicle_arguments, orbit_and_fence, sitl_endpoints
+from flight.vehicle_args import add_vehicle_arguments, orbit_and_fence, sitl_endpoints
 
 log = logging.getLogger(__name__)
 
 
-def register_survey(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "survey",
-        help="fly the whole orbit once and record every view (the field protocol's recording)",
-        description="Fly the 30 orbit points once, take one settled camera frame at each and "
-        "write DIR as a scene directory (COCO, every view waiting for the operator's answer) "
-        "plus DIR/survey.json. With --sitl, starts the simulator and surveys it (its rendered "
-        "truth lands in DIR/sitl_truth). Exit status 3: refused by the geofence; 4: the vehicle "
-        "link failed; 5: the camera failed (the vehicle is brought home first).",
+def add_survey_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Fly the 30 orbit points once, take one settled camera frame at each and write DIR as "
+        "a scene directory (COCO, every view waiting for the operator's answer) plus "
+        "DIR/survey.json. With --sitl, starts the simulator and surveys it (its rendered truth "
+        "lands in DIR/sitl_truth). Exit status 3: refused by the geofence; 4: the vehicle link "
+        "failed; 5: the camera failed (the vehicle is brought home first)."
     )
     add_vehicle_arguments(p, "survey")
     p.add_argument("--settle", type=float, default=1.0, help="seconds to settle at each view")
     p.add_argument("--frame-timeout", type=float, default=5.0, help="seconds to wait per frame")
     p.add_argument("--out", type=Path, required=True, help="scene directory to create")
-    p.set_defaults(run=run_survey, subparser=p)
 
 
 def survey_config(args: argparse.Namespace, **overrides: Any) -> Any:
@@ -74,11 +71,11 @@ def survey_sitl(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from agent.coco import ANNOTATIONS
     from flight.camera import CameraTimeout, StreamError
     from flight.geofence import GeofenceError
     from flight.survey import SurveyError, survey
     from flight.vehicle_link import LinkError
+    from orbit.coco import ANNOTATIONS
 
     given = [n for n in ("connect", "subject", "camera") if getattr(args, n) is not None]
     if args.sitl and given:
@@ -119,4 +116,10 @@ def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     return 0
 
 
-__all__ = ["register_survey", "run_survey", "sitl_survey_config", "survey_config", "survey_sitl"]
+__all__ = [
+    "add_survey_arguments",
+    "run_survey",
+    "sitl_survey_config",
+    "survey_config",
+    "survey_sitl",
+]

@@ -20,13 +20,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-import cv2
 import numpy as np
 import pymap3d
 
-from agent.orbit import OrbitConfig
-from sitl.render import Renderer, shoot, subject_box
-from sitl.world import Scene, SceneConfig
+from orbit.geometry import OrbitConfig
+from orbit.jpeg import encode_jpeg
+from scenes.render import Renderer, shoot, subject_box
+from scenes.world import Scene, SceneConfig
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ class SimCameraConfig:
     truth_capacity: int = 512
     """Frames whose ground truth is kept: enough for an operator's answer to arrive late."""
     hidden_threshold: float = _SCENE_DEFAULTS.hidden_threshold
-    """Visible fraction below which a frame has no true box, as in ``sitl.scene``."""
+    """Visible fraction below which a frame has no true box, as in ``scenes.scene``."""
     min_box_px: float = _SCENE_DEFAULTS.min_box_px
 
     def __post_init__(self) -> None:
@@ -199,13 +199,7 @@ class SimCamera:
         raw = _box(boxes[0])
         box = subject_box(boxes, fraction, self.config.hidden_threshold, self.config.min_box_px)
         shown = None if box is None else _box(box)
-        ok, buf = cv2.imencode(
-            ".jpg",
-            cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-            [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality],
-        )
-        if not ok:
-            raise RuntimeError("JPEG encoding failed")
+        jpeg = encode_jpeg(image, self.config.jpeg_quality)
         with self._cond:
             fid, self._next_id = self._next_id, self._next_id + 1
             eye_t = (float(eye[0]), float(eye[1]), float(eye[2]))
@@ -213,7 +207,7 @@ class SimCamera:
             self._truths[fid] = truth
             while len(self._truths) > self.config.truth_capacity:
                 self._truths.popitem(last=False)
-            self._latest = SimFrame(fid, timestamp, image, buf.tobytes(), truth)
+            self._latest = SimFrame(fid, timestamp, image, jpeg, truth)
             self._cond.notify_all()
             return self._latest
 

@@ -23,12 +23,12 @@ from typing import Any
 
 import pymap3d
 
-from agent.orbit import OrbitConfig
+from orbit.geometry import OrbitConfig
+from scenes.world import SceneConfig, generate_scene
 from sitl.camera import SimCamera, SimCameraConfig
 from sitl.mavlink_vehicle import MavlinkVehicle
 from sitl.operator import SimulatedOperator, SimulatedOperatorConfig
 from sitl.vehicle import VehicleConfig
-from sitl.world import SceneConfig, generate_scene
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ class SitlConfig:
     gcs_timeout_s: float = 3.0
     """Wall seconds without a ground-station heartbeat before the failsafe."""
     space_out: Path | None = None
-    """Write the scene's exploration space (agent.coco format) here, for AP in the runner."""
+    """Write the scene's exploration space (orbit.coco format) here, for AP in the runner."""
 
 
 def home_position(config: SitlConfig) -> tuple[float, float, float]:
@@ -120,8 +120,8 @@ class SitlService:
         """Render the exploration space of this scene into ``space_out`` (if asked)."""
         if self.config.space_out is None:
             return None
-        from agent.coco import write_space
-        from sitl.scene import render_space
+        from orbit.coco import write_space
+        from scenes.scene import render_space
 
         orbit = OrbitConfig()
         space = render_space(replace(self.scene_config, orbit=orbit), self.config.seed)

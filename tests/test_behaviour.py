@@ -6,24 +6,13 @@ import numpy as np
 import pytest
 
 from agent.behaviour import behaviour, episode_behaviour, format_behaviour, visited_views
-from agent.env import LEFT, REQUEST, RIGHT, STAY
-from agent.evaluate import EvalConfig, evaluate
-from agent.orbit import OrbitConfig
-from agent.space import ExplorationSpace
+from agent.config import EvalConfig
+from agent.evaluate import evaluate
+from agent.steps import LEFT, REQUEST, RIGHT, STAY
+from orbit.geometry import OrbitConfig
+from tests.support.data import space_with_subject_at
 
 ORBIT = OrbitConfig()
-
-
-def space_with_subject_at(views: set[int]) -> ExplorationSpace:
-    boxes = np.full((30, 4), np.nan)
-    for v in views:
-        boxes[v] = [40, 40, 80, 80]
-    return ExplorationSpace(
-        views=np.zeros((30, 16, 16, 3), np.uint8),
-        boxes=boxes,
-        azimuths_deg=np.arange(30) * 12.0,
-        visible_fraction=np.full(30, np.nan),
-    )
 
 
 def test_moves_follow_the_orbit_and_wrap() -> None:

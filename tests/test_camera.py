@@ -7,7 +7,6 @@ MjpegCamera exactly as it would a real camera. Every await is bounded by a timeo
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 import urllib.request
 from collections.abc import Iterator
@@ -19,10 +18,14 @@ import numpy as np
 import pymap3d
 import pytest
 
+from flight.broker import free_port
 from flight.camera import CameraTimeout, Frame, MjpegCamera, OpenCVCamera
+from scenes.scene import RenderedOrbit
+from scenes.world import SceneConfig
 from sitl.camera import SimCamera, SimCameraConfig, camera_up, pose_to_view, view_direction
-from sitl.scene import RenderedOrbit, render_orbit
-from sitl.world import SceneConfig
+from tests.support.aio import run
+from tests.support.data import solid_jpeg
+from tests.support.rendering import Rendered
 
 ORIGIN = (47.3977, 8.5456, 488.0)  # subject's lat, lon, ground altitude AMSL
 SCENE_CONFIG = SceneConfig(centre_jitter_m=0.0, n_obs=(6, 6))
@@ -50,18 +53,9 @@ def orbit_pose(view: int, centre: tuple[float, float, float]) -> Pose:
     )
 
 
-def run(coro: object, timeout: float = 15.0) -> object:
-    """Run a test coroutine with an overall deadline, so a hang fails instead of stalling CI."""
-
-    async def bounded() -> object:
-        return await asyncio.wait_for(coro, timeout)  # type: ignore[arg-type]
-
-    return asyncio.run(bounded())
-
-
 @pytest.fixture(scope="module")
-def orbit() -> RenderedOrbit:
-    return render_orbit(SCENE_CONFIG, SEED)
+def orbit(rendered: Rendered) -> RenderedOrbit:
+    return rendered.orbit(SCENE_CONFIG, SEED)
 
 
 @pytest.fixture(scope="module")
@@ -136,15 +130,9 @@ def test_frame_jpg_endpoint(sim: tuple) -> None:
     assert cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR).shape == (128, 128, 3)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_timeout_raises_camera_timeout() -> None:
     async def body() -> None:
-        url = f"http://127.0.0.1:{_free_port()}/stream.mjpg"  # nothing listens there
+        url = f"http://127.0.0.1:{free_port()}/stream.mjpg"  # nothing listens there
         async with MjpegCamera(url, reconnect_delay=0.05) as client:
             with pytest.raises(CameraTimeout, match="no frame"):
                 await client.frame(timeout=0.3)
@@ -152,14 +140,8 @@ def test_timeout_raises_camera_timeout() -> None:
     run(body())
 
 
-def _jpeg(value: int) -> bytes:
-    ok, buf = cv2.imencode(".jpg", np.full((16, 24, 3), value, np.uint8))
-    assert ok
-    return buf.tobytes()
-
-
 def test_malformed_parts_are_skipped_and_stream_reconnects() -> None:
-    good = _jpeg(200)
+    good = solid_jpeg(200, 16, 24)
     part = b"--bnd\r\nContent-Type: image/jpeg\r\n"
     first = [
         b"HTTP/1.0 200 OK\r\nContent-Type: multipart/x-mixed-replace; boundary=--bnd\r\n\r\n",

@@ -2,13 +2,13 @@
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import pytest
 
 from curiosity_cli import main
+from tests.support.processes import REPO, child_env, curiosity_command
 
 
 def test_scene_command_writes_coco_views_and_montage(tmp_path: Path) -> None:
@@ -57,7 +57,12 @@ def test_bad_arguments_fail_with_a_clear_message(
 ) -> None:
     argv = ["scene", *args] + ([] if message == "--out" else ["--out", str(tmp_path / "o")])
     proc = subprocess.run(
-        [sys.executable, "-m", "curiosity_cli", *argv], capture_output=True, text=True, timeout=60
+        curiosity_command(*argv),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=child_env(),
     )
     assert proc.returncode == 2
     assert message in proc.stderr

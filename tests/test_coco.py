@@ -8,15 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.coco import RecordingError, read_space, set_annotation, write_space
-from sitl.scene import render_space
-from sitl.world import SceneConfig
+from orbit.coco import RecordingError, read_space, set_annotation, write_space
+from scenes.world import SceneConfig
+from tests.support.rendering import Rendered
+
+SCENE, SEED = SceneConfig(n_obs=(15, 20)), 4
 
 
 @pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def scene_dir(tmp_path_factory: pytest.TempPathFactory, rendered: Rendered) -> Path:
     out = tmp_path_factory.mktemp("scene")
-    write_space(render_space(SceneConfig(n_obs=(15, 20)), 4), out)
+    write_space(rendered.space(SCENE, SEED), out)
     return out
 
 
@@ -47,8 +49,8 @@ def test_annotations_are_valid_coco(scene_dir: Path) -> None:
     assert doc["info"]["seed"] == 4
 
 
-def test_round_trip_is_lossless(scene_dir: Path) -> None:
-    original = render_space(SceneConfig(n_obs=(15, 20)), 4)
+def test_round_trip_is_lossless(scene_dir: Path, rendered: Rendered) -> None:
+    original = rendered.space(SCENE, SEED)
     loaded = read_space(scene_dir)
     assert loaded.views.tobytes() == original.views.tobytes()
     assert np.allclose(loaded.boxes, original.boxes, equal_nan=True, atol=1e-3)

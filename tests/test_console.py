@@ -24,18 +24,19 @@ from typing import Any
 
 import numpy as np
 import pytest
-from browser_operator import CHROMIUM, open_console
 
-from agent.coco import read_document, read_space, set_annotation, write_space
-from agent.space import ExplorationSpace
 from curiosity_cli import build_parser, main
-from flight.broker import free_port, start_broker
+from flight.broker import free_port
 from flight.cli import fly_sitl
 from flight.console import ConsoleConfig, console_thread
 from flight.operator import OperatorChannel, OperatorConfig
+from orbit.coco import read_document, read_space, set_annotation, write_space
+from orbit.space import ExplorationSpace
+from tests.support.browser_operator import CHROMIUM, open_console
+from tests.support.data import read_jsonl
 from trainee.detector import Detections
 
-sync_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytestmark = pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason="chromium not installed (scripts/install.sh --test)"
 )
@@ -58,31 +59,16 @@ class Background:
 
 
 @pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    with sync_api.sync_playwright() as p:
-        chromium = p.chromium.launch(executable_path=CHROMIUM, headless=True)
-        yield chromium
-        chromium.close()
-
-
-@pytest.fixture()
-def page(browser: Any) -> Iterator[Any]:
-    page = browser.new_page(viewport={"width": 1180, "height": 720})
-    yield page
-    page.close()
-
-
-@pytest.fixture(scope="module")
-def drone() -> Iterator[tuple[OperatorConfig, Any, Background]]:
-    """A broker, the console on it, and the drone's channel open on a background loop."""
+def drone(demo_broker: Any) -> Iterator[tuple[OperatorConfig, Any, Background]]:
+    """The console on a broker, and the drone's channel open on a background loop."""
     bg = Background()
-    with start_broker("embedded") as broker:
-        op = OperatorConfig(host=broker.host, port=broker.port, mission_id="console", timeout_s=20)
-        channel = OperatorChannel(op)
-        bg.submit(channel.__aenter__()).result(10)
-        with console_thread(ConsoleConfig(operator=op, port=0)) as console:
-            yield channel, console, bg
-        bg.submit(channel.__aexit__(None, None, None)).result(10)
+    broker = demo_broker
+    op = OperatorConfig(host=broker.host, port=broker.port, mission_id="console", timeout_s=20)
+    channel = OperatorChannel(op)
+    bg.submit(channel.__aenter__()).result(10)
+    with console_thread(ConsoleConfig(operator=op, port=0)) as console:
+        yield channel, console, bg
+    bg.submit(channel.__aexit__(None, None, None)).result(10)
     bg.close()
 
 
@@ -134,7 +120,7 @@ def test_flight_trains_on_the_box_drawn_in_the_console(tmp_path: Path, page: Any
         shutil.copyfile(tmp_path / "console.png", os.environ["CURIOSITY_CONSOLE_SCREENSHOT"])
     assert summary["actions"][0] == "request" and summary["faults"] == []
     assert summary["accepted_replies"] == 1 and summary["rejected_replies"] == []
-    (answer,) = [json.loads(line) for line in (out / "annotations/answers.jsonl").open()]
+    (answer,) = read_jsonl(out / "annotations/answers.jsonl")
     assert answer["operator"] == "alice" and answer["visible"] and answer["step"] == 0
     np.testing.assert_allclose(answer["box"], dragged, atol=0.5)
     # The operator's label trained the detector (the round right after the answer), then AP.

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tiny_training import tiny_config
 
 from agent.agent_policy import AgentPolicy
 from agent.checkpoint import (
@@ -19,15 +18,18 @@ from agent.checkpoint import (
     network_from_checkpoint,
     save_checkpoint,
 )
+from agent.config import EnvConfig, TrainConfig
 from agent.dqn import QNetwork, double_q_targets, latter_half_mask, sequence_loss, td_loss
-from agent.env import LEFT, REQUEST, RIGHT, EnvConfig, OrbitEnv
+from agent.env import OrbitEnv
 from agent.policies import make_policy
 from agent.replay import SequenceReplay
-from agent.train import TrainConfig, train, widened
+from agent.steps import LEFT, REQUEST, RIGHT
+from agent.train import train, widened
 from agent.training_support import ADDED_FIELDS, checkpoint_state, to_tensors
 from curiosity_cli import main
-from sitl.scene import render_space
-from sitl.world import SceneConfig
+from scenes.scene import render_space
+from scenes.world import SceneConfig
+from tests.support.tiny_training import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -325,7 +327,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path: Path, net: QNetwork) -> None
     policy.reset()  # a new episode starts from the zero state again
     again = [policy.q_values(o) for o in obs]
     np.testing.assert_array_equal(np.array(first), np.array(again))
-    assert policy.act(obs[0], {}) in range(4)
+    assert policy.act(obs[0]) in range(4)
 
 
 def test_malformed_checkpoints_are_rejected_naming_the_file(tmp_path: Path) -> None:
@@ -426,11 +428,11 @@ def test_a_run_from_before_added_fields_resumes_as_it_was(tmp_path: Path) -> Non
 def episode_returns(env: OrbitEnv, policy, space, seeds: range) -> list[float]:
     out = []
     for seed in seeds:
-        obs, info = env.reset(seed=seed, options={"space": space})
+        obs, _ = env.reset(seed=seed, options={"space": space})
         policy.reset(seed=seed)
         total, done = 0.0, False
         while not done:
-            obs, r, terminated, truncated, info = env.step(policy.act(obs, info))
+            obs, r, terminated, truncated, _info = env.step(policy.act(obs))
             total, done = total + r, terminated or truncated
         out.append(total)
     return out
@@ -456,12 +458,30 @@ def test_training_beats_random_on_an_easy_scene(tmp_path: Path) -> None:
     assert learned > random + 0.3
 
 
-def test_cli_defaults_match_the_config() -> None:
-    from agent.cli import TRAIN_OPTIONS
+def test_train_flags_come_from_the_config() -> None:
+    """Each flag's help shows TrainConfig's own default, and only the flags given are passed on
+    (the rest keep the stored configuration on --resume)."""
+    import argparse
 
+    from agent.cli import TRAIN_FLAGS, add_train_arguments
+    from orbit.cli_args import given_values
+
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    helps = {a.dest: " ".join(a.help.split()) for a in parser._actions if a.help}
     defaults = TrainConfig()
-    for flag, field, _, shown, _ in TRAIN_OPTIONS:
-        assert getattr(defaults, field) == shown, flag
+    for name in TRAIN_FLAGS:
+        value = getattr(defaults, name)
+        if isinstance(value, tuple):
+            sep = "-" if len(value) == 2 and all(isinstance(v, int) for v in value) else ","
+            shown = sep.join(map(str, value))
+        elif isinstance(value, bool):
+            shown = "yes" if value else "no"
+        else:
+            shown = "none" if value is None else str(value)
+        assert helps[name].endswith(f"(default {shown})"), name
+    args = parser.parse_args(["--out", "x", "--episodes", "7", "--curriculum", "3-9"])
+    assert given_values(args, TRAIN_FLAGS) == {"episodes": 7, "curriculum": (3, 9)}
 
 
 def test_cli_refuses_to_overwrite_a_run(tmp_path: Path) -> None:
@@ -499,11 +519,11 @@ def test_the_policy_never_asks_twice_at_a_view_without_moving() -> None:
     env = OrbitEnv(EnvConfig(budget=40, max_steps=80))
 
     def actions(policy: AgentPolicy) -> list[int]:
-        obs, info = env.reset(seed=1, options={"scene_seed": 77, "n_obs": (12, 12)})
+        obs, _ = env.reset(seed=1, options={"scene_seed": 77, "n_obs": (12, 12)})
         policy.reset(seed=1)
         done = False
         while not done:
-            obs, _, terminated, truncated, info = env.step(policy.act(obs, info))
+            obs, _, terminated, truncated, _info = env.step(policy.act(obs))
             done = terminated or truncated
         return env.actions
 

@@ -5,19 +5,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from agent import ENV_ID
-from agent.env import (
-    LEFT,
-    REQUEST,
-    RIGHT,
-    STAY,
-    EnvConfig,
-    OrbitEnv,
-    coverage,
-    draw_state,
-    reward,
-)
-from agent.orbit import OrbitConfig
+from agent.config import EnvConfig
+from agent.env import ENV_ID, OrbitEnv, reward
+from agent.observation import coverage, draw_state
+from agent.steps import LEFT, REQUEST, RIGHT, STAY
+from orbit.geometry import OrbitConfig
 from trainee.detector import Detections
 from trainee.fast import CenterNetDetector
 
@@ -96,7 +88,7 @@ def test_coverage_follows_the_views_trained_with_a_box(env: OrbitEnv) -> None:
     obs, *_ = env.step(REQUEST)
     assert obs["coverage"][0] == 0.0 and env.boxed == {start}
     env.tracker.reset()  # lose the track: the moves below train nothing
-    env.tracked = None
+    env.rules.tracked = None
     for k in range(1, 4):
         obs, *_ = env.step(RIGHT)
         assert obs["coverage"][0] == pytest.approx(k / 15)

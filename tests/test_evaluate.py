@@ -10,15 +10,12 @@ from typing import Any
 
 import pytest
 
-from agent.evaluate import (
-    EvalConfig,
-    add_imp_vs_random,
-    plan_episodes,
-    summarize,
-)
-from agent.pretraining import SEED_OFFSET
+from agent.config import EvalConfig
+from agent.evaluate import add_imp_vs_random, plan_episodes, summarize
 from agent.report import PLOTS, write_results
 from curiosity_cli import main
+from scenes.seeds import SEED_OFFSET
+from tests.support.rendering import Rendered
 
 
 def ep(p: list[float], u: list[int], seed: int = 0) -> dict[str, Any]:
@@ -209,13 +206,12 @@ def test_agent_strategy_with_a_malformed_checkpoint_names_the_file(
 
 
 def test_command_runs_recorded_scenes_from_evenly_spaced_starts(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], rendered: Rendered
 ) -> None:
-    from agent.coco import write_space
-    from sitl.scene import render_space
-    from sitl.world import SceneConfig
+    from orbit.coco import write_space
+    from scenes.world import SceneConfig
 
-    write_space(render_space(SceneConfig(), 5), tmp_path / "scene")
+    write_space(rendered.space(SceneConfig(), 5), tmp_path / "scene")
     out = tmp_path / "out"
     argv = ["evaluate", "--strategies", "jump7", "--scenes", str(tmp_path / "scene")]
     assert main([*argv, "--starts", "2", "--budget", "3", "--out", str(out)]) == 0

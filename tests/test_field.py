@@ -15,33 +15,34 @@ from typing import Any
 
 import numpy as np
 import pytest
-from browser_operator import CHROMIUM, answer_requests, open_console
 
-from agent.coco import read_document, read_space
 from curiosity_cli import main
 from flight.broker import free_port
+from orbit.coco import read_document, read_space
+from tests.support.browser_operator import CHROMIUM, answer_requests, open_console
 from trainee.boxes import iou
 
-sync_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 pytestmark = pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason="chromium not installed (scripts/install.sh --test)"
 )
 
 
-def test_survey_annotate_in_the_console_then_evaluate(tmp_path: Path, capsys: Any) -> None:
+def test_survey_annotate_in_the_console_then_evaluate(
+    tmp_path: Path, capsys: Any, page: Any
+) -> None:
     survey = tmp_path / "survey"
     flags = ["--seed", "5", "--clock-rate", "12", "--settle", "0.05"]
-    assert main(["survey", "--sitl", *flags, "--out", str(survey)]) == 0
-    truth = read_space(survey / "sitl_truth")
     port = free_port()
-    with sync_api.sync_playwright() as p, ThreadPoolExecutor(1) as pool:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True)
-        page = browser.new_page(viewport={"width": 1180, "height": 720})
+    # Each command runs in a thread of its own: the browser holds this thread's event loop.
+    with ThreadPoolExecutor(1) as pool:
+        flown = pool.submit(main, ["survey", "--sitl", *flags, "--out", str(survey)])
+        assert flown.result(timeout=600) == 0
+        truth = read_space(survey / "sitl_truth")
         session = pool.submit(main, ["annotate", str(survey), "--port", str(port)])
         open_console(page, f"http://127.0.0.1:{port}/")
         answered = answer_requests(page, truth, session.done)
         assert session.result(timeout=10) == 0
-        browser.close()
     assert answered == 30
     doc = read_document(survey)
     assert all(img["annotated"] and img["annotated_by"] == "console" for img in doc["images"])

@@ -12,7 +12,6 @@ import json
 import math
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections import defaultdict
@@ -22,15 +21,18 @@ from typing import Any
 import pytest
 import rerun as rr
 
-from agent.env import LEFT, RIGHT
 from agent.idle import IdleConfig
-from agent.orbit import OrbitConfig
+from agent.policies import tracked
+from agent.steps import LEFT, RIGHT
 from curiosity_cli import build_parser, main
-from flight.broker import MosquittoBroker, start_broker
+from flight.broker import MosquittoBroker
 from flight.cli import fly_sitl, sitl_mission_config
 from flight.mission import Mission
-from flight.sitl_process import SitlProcessConfig, running_sitl
 from flight.vehicle_link import LinkConfig, LinkError, LinkLost, VehicleLink
+from orbit.geometry import OrbitConfig
+from tests.support.aio import run
+from tests.support.data import read_jsonl
+from tests.support.processes import REPO, child_env, curiosity_command
 
 ORBIT = OrbitConfig()
 
@@ -49,10 +51,7 @@ def _steps_per_entity(path: Path) -> dict[str, list[int]]:
 
 
 def _answers(out: Path) -> list[dict[str, Any]]:
-    path = out / "annotations" / "answers.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return read_jsonl(out / "annotations" / "answers.jsonl")
 
 
 def _check_orbit(summary: dict[str, Any]) -> None:
@@ -154,34 +153,32 @@ def test_geofence_refuses_before_arming(tmp_path: Path, capsys: pytest.CaptureFi
     assert any("GeofenceError" in f for f in summary["faults"])
 
 
-def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path) -> None:
+def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path, start_sitl: Any) -> None:
     out = tmp_path / "killed"
-    cfg = SitlProcessConfig(seed=2, clock_rate=8.0, space_out=out / "space")
-    with running_sitl(cfg) as sitl:
-        info = sitl.info
-        args = _args(out, "--steps", "30", "--policy", "orbit")
-        config = sitl_mission_config(
-            args,
-            info,
-            frame_timeout_s=2.0,
-            link=LinkConfig(command_timeout_s=1.0, link_timeout_s=1.5),
-        )
-        mission = Mission(config)
+    sitl = start_sitl(seed=2, clock_rate=8.0, space_out=out / "space")
+    args = _args(out, "--steps", "30", "--policy", "orbit")
+    config = sitl_mission_config(
+        args,
+        sitl.info,
+        frame_timeout_s=2.0,
+        link=LinkConfig(command_timeout_s=1.0, link_timeout_s=1.5),
+    )
+    mission = Mission(config)
 
-        async def fly_and_kill() -> None:
-            async def killer() -> None:
-                while mission.completed_steps < 3:
-                    await asyncio.sleep(0.05)
-                sitl.kill()
+    async def fly_and_kill() -> None:
+        async def killer() -> None:
+            while mission.completed_steps < 3:
+                await asyncio.sleep(0.05)
+            sitl.kill()
 
-            kill = asyncio.create_task(killer())
-            try:
-                await asyncio.wait_for(mission.run(), 60.0)
-            finally:
-                kill.cancel()
+        kill = asyncio.create_task(killer())
+        try:
+            await asyncio.wait_for(mission.run(), 60.0)
+        finally:
+            kill.cancel()
 
-        with pytest.raises((LinkError, TimeoutError)):
-            asyncio.run(fly_and_kill())
+    with pytest.raises((LinkError, TimeoutError)):
+        asyncio.run(fly_and_kill())
     summary = json.loads((out / "summary.json").read_text())
     assert 3 <= summary["steps"] < 30
     assert summary["faults"] and summary["safe_state"].startswith("failsafe")
@@ -191,7 +188,7 @@ def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path) -> None:
 
 
 def test_telemetry_stops_mid_mission_detected_and_ends_safely(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, demo_broker: Any, start_sitl: Any
 ) -> None:
     """The SITL freezes (SIGSTOP) while the vehicle flies to a view: no telemetry, process alive.
 
@@ -221,52 +218,51 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
 
     monkeypatch.setattr(VehicleLink, "_until", spy)
     monkeypatch.setattr(VehicleLink, "fresh_pose", fresh_spy)
-    with start_broker("embedded") as broker:
-        cfg = SitlProcessConfig(
-            seed=1,
-            clock_rate=8.0,
-            mqtt=(broker.host, broker.port),
-            mission_id="frozen",
-            space_out=out / "space",
-        )
-        with running_sitl(cfg) as sitl:
-            info = sitl.info
-            args = _args(out, "--steps", "30", "--policy", "jump7", "--mission-id", "frozen")
-            args.mqtt = (broker.host, broker.port)
-            config = sitl_mission_config(
-                args,
-                info,
-                frame_timeout_s=5.0,
-                link=LinkConfig(command_timeout_s=1.0, link_timeout_s=link_timeout_s),
-            )
-            mission = Mission(config)
-            frozen_at: list[float] = []
+    broker = demo_broker
+    sitl = start_sitl(
+        seed=1,
+        clock_rate=8.0,
+        mqtt=(broker.host, broker.port),
+        mission_id="frozen",
+        space_out=out / "space",
+    )
+    info = sitl.info
+    args = _args(out, "--steps", "30", "--policy", "jump7", "--mission-id", "frozen")
+    args.mqtt = (broker.host, broker.port)
+    config = sitl_mission_config(
+        args,
+        info,
+        frame_timeout_s=5.0,
+        link=LinkConfig(command_timeout_s=1.0, link_timeout_s=link_timeout_s),
+    )
+    mission = Mission(config)
+    frozen_at: list[float] = []
 
-            async def fly_and_freeze() -> None:
-                async def freezer() -> None:
-                    await waiting.wait()
-                    sitl.proc.send_signal(signal.SIGSTOP)
-                    frozen_at.append(time.monotonic())
-                    try:
-                        while not detected_at:  # the runner noticed: let the vehicle go on
-                            await asyncio.sleep(0.02)
-                    finally:
-                        sitl.proc.send_signal(signal.SIGCONT)
-
-                freeze = asyncio.create_task(freezer())
-                try:
-                    await asyncio.wait_for(mission.run(), 60.0)
-                finally:
-                    await asyncio.wait([freeze], timeout=1.0)
-                    freeze.cancel()
-
+    async def fly_and_freeze() -> None:
+        async def freezer() -> None:
+            await waiting.wait()
+            sitl.proc.send_signal(signal.SIGSTOP)
+            frozen_at.append(time.monotonic())
             try:
-                with pytest.raises(LinkLost):
-                    asyncio.run(fly_and_freeze())
+                while not detected_at:  # the runner noticed: let the vehicle go on
+                    await asyncio.sleep(0.02)
             finally:
-                if sitl.proc.poll() is None:
-                    sitl.proc.send_signal(signal.SIGCONT)
-            assert sitl.proc.poll() is None, "the frozen SITL should have stayed alive"
+                sitl.proc.send_signal(signal.SIGCONT)
+
+        freeze = asyncio.create_task(freezer())
+        try:
+            await asyncio.wait_for(mission.run(), 60.0)
+        finally:
+            await asyncio.wait([freeze], timeout=1.0)
+            freeze.cancel()
+
+    try:
+        with pytest.raises(LinkLost):
+            asyncio.run(fly_and_freeze())
+    finally:
+        if sitl.proc.poll() is None:
+            sitl.proc.send_signal(signal.SIGCONT)
+    assert sitl.proc.poll() is None, "the frozen SITL should have stayed alive"
     assert frozen_at and detected_at
     assert detected_at[0] - frozen_at[0] <= link_timeout_s + 1.5
     summary = json.loads((out / "summary.json").read_text())
@@ -287,22 +283,9 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
 
 def test_ctrl_c_returns_and_lands(tmp_path: Path) -> None:
     out = tmp_path / "interrupted"
-    cmd = [
-        sys.executable,
-        "-m",
-        "curiosity_cli",
-        "fly",
-        "--sitl",
-        "--clock-rate",
-        "8",
-        "--steps",
-        "30",
-        "--policy",
-        "orbit",
-        "--out",
-        str(out),
-    ]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    flags = ["--clock-rate", "8", "--steps", "30", "--policy", "orbit", "--out", str(out)]
+    cmd = curiosity_command("fly", "--sitl", *flags)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env())
     flying = threading.Event()
 
     def drain() -> None:
@@ -360,25 +343,24 @@ class Dither:
     def reset(self, seed: int | None = None) -> None:
         self.k = 0
 
-    def act(self, observation: Any, info: dict[str, Any]) -> int:
+    def act(self, observation: Any) -> int:
         self.k += 1
-        assert info["tracked_box"] is None  # no ask, so never a track
+        assert not tracked(observation)  # no ask, so never a track
         return LEFT if self.k % 2 else RIGHT
 
 
-def test_an_idle_policy_ends_the_orbit_early_and_lands(tmp_path: Path) -> None:
+def test_an_idle_policy_ends_the_orbit_early_and_lands(tmp_path: Path, start_sitl: Any) -> None:
     out = tmp_path / "idle"
-    cfg = SitlProcessConfig(seed=3, clock_rate=8.0, space_out=out / "space")
-    with running_sitl(cfg) as sitl:
-        # the rule is on by default for the agent only; this flight names the agent's count
-        assert Mission(sitl_mission_config(_args(out), sitl.info)).idle_config.moves == 0
-        agent = sitl_mission_config(_args(out, "--policy", "agent"), sitl.info)
-        assert Mission(agent).idle_config == IdleConfig()
-        moves = IdleConfig().moves
-        args = _args(out, "--steps", "30", "--stop-when-idle", str(moves))
-        mission = Mission(sitl_mission_config(args, sitl.info))
-        mission.policy = Dither()
-        summary = asyncio.run(asyncio.wait_for(mission.run(), 90.0))
+    sitl = start_sitl(seed=3, clock_rate=8.0, space_out=out / "space")
+    # the rule is on by default for the agent only; this flight names the agent's count
+    assert Mission(sitl_mission_config(_args(out), sitl.info)).idle_config.moves == 0
+    agent = sitl_mission_config(_args(out, "--policy", "agent"), sitl.info)
+    assert Mission(agent).idle_config == IdleConfig()
+    moves = IdleConfig().moves
+    args = _args(out, "--steps", "30", "--stop-when-idle", str(moves))
+    mission = Mission(sitl_mission_config(args, sitl.info))
+    mission.policy = Dither()
+    summary = run(mission.run(), 90.0)
     assert summary["idle_at"] == moves - 1 and summary["steps"] == moves
     assert summary["actions"] == ["left", "right"] * (moves // 2)
     assert summary["training_rounds"] == 0 and summary["faults"] == []

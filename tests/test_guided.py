@@ -9,19 +9,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tiny_training import tiny_config
 
 from agent.checkpoint import CheckpointError, load_checkpoint
+from agent.config import EnvConfig, TrainConfig
 from agent.dqn import QNetwork, margin_loss, td_loss
-from agent.env import REQUEST, RIGHT, STAY, EnvConfig, OrbitEnv
+from agent.env import OrbitEnv
 from agent.policies import AskStayPolicy, make_policy
 from agent.replay import SequenceReplay
 from agent.schedule import guide_for, reset_arguments
-from agent.train import TrainConfig, train
+from agent.steps import REQUEST, RIGHT, STAY
+from agent.train import train
 from agent.training_support import to_tensors
 from curiosity_cli import main
-from sitl.scene import render_space
-from sitl.world import SceneConfig
+from scenes.scene import render_space
+from scenes.world import SceneConfig
+from tests.support.tiny_training import tiny_config
 
 
 def state(is_tracked: bool) -> dict[str, np.ndarray]:
@@ -47,15 +49,15 @@ def test_ask_stay_rule_asks_trains_sweeps_and_stops_asking() -> None:
         (False, RIGHT), (False, RIGHT),  # "not visible": nothing to train on
         (False, RIGHT), (False, RIGHT), (False, RIGHT),  # asks used up: never asks again
     ]  # fmt: skip
-    assert [rule.act(state(t), {}) for t, _ in script] == [a for _, a in script]
+    assert [rule.act(state(t)) for t, _ in script] == [a for _, a in script]
     rule.reset()  # a new episode asks again
-    assert rule.act(state(False), {}) == REQUEST
+    assert rule.act(state(False)) == REQUEST
 
 
 def test_ask_stay_rule_waits_for_the_gap() -> None:
     rule = make_policy("ask3stay0gap4")
     rule.reset()
-    acts = [rule.act(state(False), {}) for _ in range(11)]
+    acts = [rule.act(state(False)) for _ in range(11)]
     assert acts == [REQUEST, RIGHT, RIGHT, RIGHT, RIGHT, REQUEST, RIGHT, RIGHT, RIGHT, RIGHT,
                     REQUEST]  # fmt: skip
     with pytest.raises(ValueError, match="asks >= 1"):

@@ -1,16 +1,18 @@
 """The idle rule: back-and-forth moves with nothing tracked, in unit cases and real episodes."""
 
-from typing import Any
 
 import numpy as np
 import pytest
 
 from agent.behaviour import behaviour, episode_behaviour, scene_loader
-from agent.env import LEFT, REQUEST, RIGHT, STAY, OrbitEnv
-from agent.evaluate import EvalConfig, PlanItem, evaluate, run_episode
+from agent.config import EvalConfig
+from agent.env import OrbitEnv
+from agent.evaluate import PlanItem, evaluate, run_episode
 from agent.idle import IdleConfig, IdleWatch, idle_point
-from agent.orbit import OrbitConfig
-from tests.test_behaviour import space_with_subject_at
+from agent.policies import tracked
+from agent.steps import LEFT, REQUEST, RIGHT, STAY
+from orbit.geometry import OrbitConfig
+from tests.support.data import space_with_subject_at
 
 
 def watch_all(actions: list[int], tracked: list[bool], moves: int = 4) -> list[bool]:
@@ -77,11 +79,11 @@ class AskThenDither:
     def reset(self, seed: int | None = None) -> None:
         self.asked, self.lost, self.last = False, False, LEFT
 
-    def act(self, observation: dict[str, np.ndarray], info: dict[str, Any]) -> int:
+    def act(self, observation: dict[str, np.ndarray]) -> int:
         if not self.asked:
             self.asked = True
             return REQUEST
-        self.lost = self.lost or info["tracked_box"] is None
+        self.lost = self.lost or not tracked(observation)
         if not self.lost:
             return RIGHT
         self.last = RIGHT if self.last == LEFT else LEFT

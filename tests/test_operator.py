@@ -2,7 +2,8 @@
 loopback binding, and annotations that survive kill -9.
 
 Every broker here is started by the tests (mosquitto subprocess, and amqtt in-process when
-installed) on 127.0.0.1 and a random port; every await is bounded by a timeout.
+installed; the shared ones are tests/conftest.py's) on 127.0.0.1 and a random port; every await
+is bounded by a timeout.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Coroutine, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,14 +30,11 @@ from flight.annotations import AnnotationLog
 from flight.broker import BrokerTLS, EmbeddedBroker, MosquittoBroker, start_broker
 from flight.operator import OperatorAnswer, OperatorChannel, OperatorConfig, OperatorTimeout
 from sitl.operator import HOSTILE_VARIANTS, SimulatedOperator, SimulatedOperatorConfig
+from tests.support.aio import run
+from tests.support.processes import REPO, child_env
 
-REPO = Path(__file__).resolve().parents[1]
 W, H = 320, 240
 TRUTH: dict[int, list[float] | None] = {7: [100.0, 60.0, 200.0, 120.0], 8: None}
-
-
-def run(coro: Coroutine[Any, Any, Any], timeout: float = 15.0) -> Any:
-    return asyncio.run(asyncio.wait_for(coro, timeout))
 
 
 def view(seed: int = 0) -> np.ndarray:
@@ -48,27 +45,6 @@ def view(seed: int = 0) -> np.ndarray:
     image[..., 1] = np.linspace(0, 255, H, dtype=np.uint8)[:, None]
     image[60:120, 100:200] = rng.integers(0, 255, 3, dtype=np.uint8)
     return image
-
-
-@pytest.fixture(scope="module")
-def mosquitto() -> Iterator[MosquittoBroker]:
-    if not MosquittoBroker.available():
-        pytest.skip("mosquitto is not installed (apt-get install -y mosquitto)")
-    with MosquittoBroker() as broker:
-        yield broker
-
-
-@pytest.fixture(scope="module")
-def embedded() -> Iterator[EmbeddedBroker]:
-    if not EmbeddedBroker.available():
-        pytest.skip("amqtt is not installed")
-    with EmbeddedBroker() as broker:
-        yield broker
-
-
-@pytest.fixture(params=["mosquitto", "embedded"])
-def broker(request: pytest.FixtureRequest) -> Any:
-    return request.getfixturevalue(request.param)
 
 
 def configs(port: int, mission: str, **sim: Any) -> tuple[OperatorConfig, SimulatedOperatorConfig]:
@@ -330,10 +306,11 @@ def test_annotations_survive_kill9(mosquitto: MosquittoBroker, tmp_path: Path) -
 
     async def main() -> list[str]:
         async with SimulatedOperator(sim, KILL_TRUTH.get):
-            env = {**os.environ, "PYTHONPATH": str(REPO)}
             cmd = [sys.executable, "-c", CHILD, str(mosquitto.port), str(tmp_path)]
             pipe = asyncio.subprocess.PIPE
-            child = await asyncio.create_subprocess_exec(*cmd, cwd=REPO, env=env, stdout=pipe)
+            child = await asyncio.create_subprocess_exec(
+                *cmd, cwd=REPO, env=child_env(), stdout=pipe
+            )
             assert child.stdout is not None
             accepted = []
             try:
@@ -372,7 +349,7 @@ def make_answer(step: int, box: list[float] | None) -> OperatorAnswer:
 
 
 def test_recover_rebuilds_coco_from_answers(tmp_path: Path) -> None:
-    from agent.coco import read_space
+    from orbit.coco import read_space
 
     store = AnnotationLog(tmp_path)
     store.record(make_answer(0, [10.0, 20.0, 110.0, 90.0]), view(0))
@@ -388,7 +365,7 @@ def test_recover_rebuilds_coco_from_answers(tmp_path: Path) -> None:
     restored = AnnotationLog(tmp_path)
     assert [e["request_id"] for e in restored.entries] == ["req-0", "req-1", "req-2"]
     assert store.answers_path.read_text().endswith("}\n")
-    space = read_space(tmp_path / "annotations")  # agent.coco reads it as a scene
+    space = read_space(tmp_path / "annotations")  # orbit.coco reads it as a scene
     assert space.n_views == 3
     np.testing.assert_allclose(space.box(0), [10, 20, 110, 90])
     assert space.box(1) is None

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.orbit import OrbitConfig, look_at_direction
+from orbit.geometry import OrbitConfig, look_at_direction
 
 
 def test_paper_defaults() -> None:

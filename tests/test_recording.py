@@ -9,24 +9,21 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
 
-from agent.orbit import OrbitConfig
 from flight import recording
+from orbit.geometry import OrbitConfig
+from tests.support.data import solid_jpeg
 from trainee.detector import Detections
 
 STEPS = 6
 
 
 def _jpeg(step: int) -> bytes:
-    image = np.full((64, 80, 3), 20 * step, dtype=np.uint8)
-    ok, buf = cv2.imencode(".jpg", image)
-    assert ok
-    return buf.tobytes()
+    return solid_jpeg(20 * step, 64, 80)
 
 
 def _read(path: Path) -> dict[str, list[dict[str, object]]]:

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from sitl.scene import render_orbit, render_space
-from sitl.world import OBSTACLES, SUBJECTS, SceneConfig, generate_scene
+from scenes.scene import render_orbit, render_space
+from scenes.world import OBSTACLES, SUBJECTS, SceneConfig, generate_scene
 
 
 def test_same_seed_gives_byte_identical_views() -> None:

@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sitl.mavlink_vehicle import MavlinkVehicle
 from sitl.vehicle import FlightMode, KinematicVehicle, LandedState, VehicleConfig
+from tests.support.aio import run
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -382,7 +383,7 @@ async def mavsdk_flight(mv: MavlinkVehicle) -> dict[str, float]:
 def test_mavsdk_flies_the_vehicle() -> None:
     cfg = VehicleConfig(clock_rate=8.0)
     with MavlinkVehicle(cfg) as mv:
-        stats = asyncio.run(asyncio.wait_for(mavsdk_flight(mv), 45.0))
+        stats = run(mavsdk_flight(mv), 45.0)
         log.info("MAVSDK flight: %s", stats)
         pose = mv.pose()
     assert not pose.armed and pose.landed == LandedState.ON_GROUND

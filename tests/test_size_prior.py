@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from agent.pretraining import PretrainDataConfig, add_size_prior
-from sitl.scene import render_orbit, render_space
-from sitl.world import SceneConfig
+from scenes.pretraining import PretrainDataConfig, add_size_prior
+from scenes.scene import render_orbit
+from scenes.world import SceneConfig
+from tests.support.rendering import Rendered
 from trainee.centernet import (
     FEATURES,
     Backbone,
@@ -103,8 +104,8 @@ def test_fitting_refuses_empty_or_mismatched_samples() -> None:
 
 
 @pytest.fixture(scope="module")
-def space():
-    return render_space(SceneConfig(), 101)
+def space(rendered: Rendered):
+    return rendered.space(SceneConfig(), 101)  # a scene of tests/test_trainee_fast.py too
 
 
 def test_held_sizes_come_from_the_prior_and_learnt_sizes_from_the_head(space) -> None:

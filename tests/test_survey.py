@@ -13,19 +13,18 @@ import io
 import json
 import logging
 import shutil
-import socket
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from agent.coco import RecordingError, read_space, set_annotation, write_space
 from agent.evaluate import check_scenes
-from agent.orbit import OrbitConfig
-from agent.space import ExplorationSpace, square_resized
 from curiosity_cli import main
-from flight.sitl_process import SitlProcessConfig, running_sitl
+from flight.broker import free_port
+from orbit.coco import RecordingError, read_space, set_annotation, write_space
+from orbit.geometry import OrbitConfig
+from orbit.space import ExplorationSpace, square_resized
 
 ORBIT = OrbitConfig()
 CLOCK_RATE = "12"
@@ -107,26 +106,22 @@ def test_unannotated_survey_is_refused_then_evaluates_once_annotated(
     assert [e["start_view"] for e in episodes] == [0, 15]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_dead_camera_or_fence_refuses_before_arming(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
+    start_sitl: Any,
 ) -> None:
     """Both pre-flight checks stop the survey on the ground, with a clear message."""
-    with running_sitl(SitlProcessConfig(seed=0, clock_rate=float(CLOCK_RATE))) as sitl:
-        info = sitl.info
-        base = ["survey", "--connect", info["mavlink"]]
-        base += ["--subject", ",".join(map(str, info["subject"])), "--frame-timeout", "1.5"]
-        dead = f"http://127.0.0.1:{_free_port()}/stream.mjpg"
-        assert main([*base, "--camera", dead, "--out", str(tmp_path / "cam")]) == 5
-        assert "camera failed" in caplog.text and dead in caplog.text
-        fence = ["--camera", info["camera"], "--max-radius", "100"]
-        assert main([*base, *fence, "--out", str(tmp_path / "fence")]) == 3
-        assert "refused: geofence" in capsys.readouterr().out
+    info = start_sitl(seed=0, clock_rate=float(CLOCK_RATE)).info
+    base = ["survey", "--connect", info["mavlink"]]
+    base += ["--subject", ",".join(map(str, info["subject"])), "--frame-timeout", "1.5"]
+    dead = f"http://127.0.0.1:{free_port()}/stream.mjpg"
+    assert main([*base, "--camera", dead, "--out", str(tmp_path / "cam")]) == 5
+    assert "camera failed" in caplog.text and dead in caplog.text
+    fence = ["--camera", info["camera"], "--max-radius", "100"]
+    assert main([*base, *fence, "--out", str(tmp_path / "fence")]) == 3
+    assert "refused: geofence" in capsys.readouterr().out
     for name, fault in (("cam", "CameraTimeout"), ("fence", "GeofenceError")):
         summary = json.loads((tmp_path / name / "survey.json").read_text())
         assert summary["safe_state"] == "on ground", summary
@@ -212,7 +207,7 @@ def test_per_image_extras_are_written_kept_by_answers_and_never_clash(tmp_path: 
         write_space(space, tmp_path / "t", extras=[{"azimuth_deg": 1.0}] * 30)
 
 
-def test_a_survey_cut_short_keeps_what_it_captured(tmp_path: Path) -> None:
+def test_a_survey_cut_short_keeps_what_it_captured(tmp_path: Path, start_sitl: Any) -> None:
     """The vehicle vanishes mid-orbit: the error names the link, the frames flown stay."""
     import asyncio
 
@@ -220,44 +215,44 @@ def test_a_survey_cut_short_keeps_what_it_captured(tmp_path: Path) -> None:
     from flight.vehicle_link import LinkConfig, LinkError
 
     out = tmp_path / "cut"
-    with running_sitl(SitlProcessConfig(seed=2, clock_rate=float(CLOCK_RATE))) as sitl:
-        info = sitl.info
-        config = SurveyConfig(
-            connect=info["mavlink"],
-            camera=info["camera"],
-            subject=tuple(info["subject"]),
-            out=out,
-            settle_s=0.05,
-            frame_timeout_s=2.0,
-            link=LinkConfig(command_timeout_s=1.0, link_timeout_s=1.5),
-        )
+    sitl = start_sitl(seed=2, clock_rate=float(CLOCK_RATE))
+    info = sitl.info
+    config = SurveyConfig(
+        connect=info["mavlink"],
+        camera=info["camera"],
+        subject=tuple(info["subject"]),
+        out=out,
+        settle_s=0.05,
+        frame_timeout_s=2.0,
+        link=LinkConfig(command_timeout_s=1.0, link_timeout_s=1.5),
+    )
 
-        captured: list[str] = []
-        handler = logging.Handler()
-        handler.emit = lambda record: captured.append(record.getMessage())  # type: ignore[method-assign]
-        survey_log = logging.getLogger("flight.survey")
-        level = survey_log.level
-        survey_log.setLevel(logging.INFO)
-        survey_log.addHandler(handler)
+    captured: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda record: captured.append(record.getMessage())  # type: ignore[method-assign]
+    survey_log = logging.getLogger("flight.survey")
+    level = survey_log.level
+    survey_log.setLevel(logging.INFO)
+    survey_log.addHandler(handler)
 
-        async def survey_and_kill() -> None:
-            async def killer() -> None:  # once view 3 is captured, the vehicle vanishes
-                while not any(m.startswith("view 3:") for m in captured):
-                    await asyncio.sleep(0.05)
-                sitl.kill()
+    async def survey_and_kill() -> None:
+        async def killer() -> None:  # once view 3 is captured, the vehicle vanishes
+            while not any(m.startswith("view 3:") for m in captured):
+                await asyncio.sleep(0.05)
+            sitl.kill()
 
-            kill = asyncio.create_task(killer())
-            try:
-                await asyncio.wait_for(survey(config), 90.0)
-            finally:
-                kill.cancel()
-
+        kill = asyncio.create_task(killer())
         try:
-            with pytest.raises((LinkError, TimeoutError)):
-                asyncio.run(survey_and_kill())
+            await asyncio.wait_for(survey(config), 90.0)
         finally:
-            survey_log.removeHandler(handler)
-            survey_log.setLevel(level)
+            kill.cancel()
+
+    try:
+        with pytest.raises((LinkError, TimeoutError)):
+            asyncio.run(survey_and_kill())
+    finally:
+        survey_log.removeHandler(handler)
+        survey_log.setLevel(level)
     summary = json.loads((out / "survey.json").read_text())
     assert 4 <= summary["views"] < 30 and summary["faults"]
     kept = sorted(p.name for p in (out / PARTIAL).glob("*.png"))

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from sitl.scene import render_orbit, render_space
-from sitl.world import SceneConfig
+from scenes.world import SceneConfig
+from tests.support.rendering import Rendered
 from trainee.boxes import BoxError, iou_matrix
 from trainee.detector import Detector
 from trainee.fast import CenterNetConfig, CenterNetDetector, _Event, _Replay
@@ -16,8 +16,8 @@ SEEDS = (101, 202, 303)  # evaluation-range seeds: never used in pretraining
 
 
 @pytest.fixture(scope="module")
-def spaces():
-    return [render_space(SceneConfig(), s) for s in SEEDS]
+def spaces(rendered: Rendered):
+    return [rendered.space(SceneConfig(), s) for s in SEEDS]
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +54,9 @@ def test_rounds_on_the_true_boxes_raise_ap_substantially(detector, spaces) -> No
     assert np.mean(gains) > 0.45, gains
 
 
-def test_training_on_a_wrong_box_lowers_ap(detector, spaces) -> None:
+def test_training_on_a_wrong_box_lowers_ap(detector, spaces, rendered: Rendered) -> None:
     space = spaces[0]
-    orbit = render_orbit(SceneConfig(), SEEDS[0])
+    orbit = rendered.orbit(SceneConfig(), SEEDS[0])
     detector.reset(1)
     detector.prepare(space.views)
     train_orbit(detector, space, 30)

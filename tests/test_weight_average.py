@@ -6,13 +6,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from tiny_training import tiny_config
 
 from agent.checkpoint import CheckpointError, export_policy, load_checkpoint
 from agent.dqn import QNetwork
 from agent.train import train
 from agent.weight_average import WeightAverages
 from curiosity_cli import main
+from tests.support.tiny_training import tiny_config
 
 
 def filled(value: float) -> QNetwork:

@@ -1,6 +1,7 @@
 """Acting-time variants of a trained agent, without retraining: a quick probe on validation seeds.
 
-    python scripts/probe_agent.py --episodes 30 --seed 500 [--n-obs 15-20 --decoys 2] \
+    python docs/experiments/scripts/probe_agent.py --episodes 30 --seed 500 \
+        [--n-obs 15-20 --decoys 2] \
         [--checkpoints A.pt B.pt ...] [--ask-bias 0 0.03 0.1] [--tracker-thresh 0.3 0.2]
 
 Each variant runs on the same episodes (the evaluation harness's plan for ``--seed``) and prints
@@ -14,7 +15,7 @@ P_T, sum u and ITB, averaged as ``curiosity evaluate`` averages them:
   a box, so that later asks go elsewhere;
 * ``--tracker-thresh T``: the tracker's failure threshold t_tr in the environment;
 * ``--set FIELD=VALUE ...``: trainee settings (``CenterNetConfig`` fields), as in
-  ``scripts/probe_trainee.py``.
+  ``docs/experiments/scripts/probe_trainee.py``.
 
 All keep the no-repeat-ask rule of :class:`agent.agent_policy.AgentPolicy`.
 """
@@ -36,10 +37,11 @@ from probe_trainee import (  # scripts/ is on the path of a script run
 
 from agent.agent_policy import AgentPolicy, Observation, observation_tensors
 from agent.dqn import LSTMState, QNetwork
-from agent.env import REQUEST, OrbitEnv
+from agent.env import OrbitEnv
 from agent.evaluate import plan_episodes, run_episode, summarize
-from agent.orbit import OrbitConfig
-from agent.policies import DEFAULT_AGENT
+from agent.policies import DEFAULT_AGENT, tracked
+from agent.steps import REQUEST
+from orbit.geometry import OrbitConfig
 from trainee.fast import CenterNetConfig, CenterNetDetector
 from trainee.tracker import TrackerConfig
 
@@ -66,13 +68,13 @@ class ProbePolicy(AgentPolicy):
         self._last_ask: int | None = None  # the view of the last action, if it was an ask
         self._block = False  # no ask this step (near a labelled view)
 
-    def act(self, observation: Observation, info: dict) -> int:
+    def act(self, observation: Observation) -> int:
         view = self.orbit.view_index(float(observation["position"][0]) * 360.0)
-        if self._last_ask is not None and info.get("tracked_box") is not None:
+        if self._last_ask is not None and tracked(observation):
             self._boxed.append(self._last_ask)
         self._last_ask = None
         self._block = any(self.orbit.ring_distance(view, b) < self.spacing for b in self._boxed)
-        action = super().act(observation, info)
+        action = super().act(observation)
         self._block = False
         if action == REQUEST:
             self._last_ask = view

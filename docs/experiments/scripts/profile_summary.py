@@ -1,7 +1,7 @@
 """Where a training run's time goes, from a cProfile dump of ``curiosity train``.
 
     python -m cProfile -o train.prof -m curiosity_cli train --episodes 16 --out /tmp/prof
-    python scripts/profile_summary.py train.prof
+    python docs/experiments/scripts/profile_summary.py train.prof
 
 Prints each phase of the training loop as seconds and as a share of ``agent.train.train``.
 The phases nest (a training round is part of an environment step), so shares do not add up.
@@ -19,7 +19,7 @@ PHASES = (
     ("  AP over the 30 views", "agent/env.py", "_evaluate", None),
     ("  tracker update", "trainee/tracker.py", "update", None),
     ("environment reset", "agent/env.py", "reset", None),
-    ("  scene rendering", "sitl/scene.py", "render_space", None),
+    ("  scene rendering", "scenes/scene.py", "render_space", None),
     ("  feature cache (prepare)", "trainee/fast.py", "prepare", None),
     ("acting: Q-network forward", "torch/nn/modules/module.py", "_wrapped_call_impl", TRAIN),
     ("DQN update (TD loss, backward, Adam)", "agent/train.py", "update", None),

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.orbit import OrbitConfig
+from orbit.geometry import OrbitConfig
 
 SUBJECTS = ("house", "plane", "cube", "capsule", "car", "sphere")
 OBSTACLES = ("building", "tower", "wall", "silo", "pole", "tree", "rock", "billboard")

@@ -1,6 +1,6 @@
 """The paper's field protocol on SITL recordings, end to end, with a scripted console operator.
 
-    .venv/bin/python scripts/field_demo.py --out runs/field [--seeds 1 2 3]
+    .venv/bin/python docs/experiments/scripts/field_demo.py --out runs/field [--seeds 1 2 3]
 
 For each seed: ``curiosity survey --sitl`` flies the orbit once and records its 30 views;
 ``curiosity annotate`` serves the operator console, where a scripted person in headless chromium
@@ -17,14 +17,13 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))
 
-from browser_operator import CHROMIUM, answer_requests, open_console  # noqa: E402
-
-from agent.coco import read_document, read_space, unannotated  # noqa: E402
 from curiosity_cli import main as curiosity  # noqa: E402
 from flight.broker import free_port  # noqa: E402
+from orbit.coco import read_document, read_space, unannotated  # noqa: E402
+from tests.support.browser_operator import CHROMIUM, answer_requests, open_console  # noqa: E402
 
 STRATEGIES = "random,orbit,jump7,jump10,hist0.2,hist0.7,uncertainty,oracle,agent"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from agent.space import ExplorationSpace
+from orbit.space import ExplorationSpace
 
 BOX_COLOUR = (0, 255, 0)
 

@@ -1,6 +1,6 @@
 """Round trip of a box request through the operator console, with no person in the loop.
 
-    .venv/bin/python scripts/console_rtt.py [mosquitto] [embedded]
+    .venv/bin/python docs/experiments/scripts/console_rtt.py [mosquitto] [embedded]
 
 drone (OperatorChannel.request) -> MQTT -> console server -> WebSocket -> the page in headless
 chromium, patched to answer each request at once -> back the same way. Prints the median and

@@ -14,10 +14,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import torch
 
-from sitl.scene import render_space
-from sitl.world import SceneConfig
+from scenes.scene import render_space
+from scenes.world import SceneConfig
 from trainee.factory import make_detector
 from trainee.metrics import average_precision
 from trainee.tracker import Tracker
@@ -95,6 +94,8 @@ def bench_tracker(views: np.ndarray, boxes: np.ndarray, repeats: int) -> float:
 
 def bench_trainee(config: BenchConfig) -> dict:
     """All measurements as one JSON-serialisable dictionary."""
+    import torch  # here, so that the config above imports without it (for the CLI)
+
     torch.set_num_threads(config.threads)
     cv2.setNumThreads(1)
     space = render_space(SceneConfig(), config.seed)

@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from sitl.world import Part, Scene, SceneObject
+from scenes.world import Part, Scene, SceneObject
 
 
 @contextlib.contextmanager

@@ -1,6 +1,7 @@
 """How much AP a base model lets each strategy reach: a quick probe of trainee settings.
 
-    python scripts/probe_trainee.py --weights builtin old.pt --episodes 30 --seed 500 \
+    python docs/experiments/scripts/probe_trainee.py \
+        --weights builtin old.pt --episodes 30 --seed 500 \
         --strategies ask1stay99gap0,ask2stay50gap10,jump10,orbit [--set replay_per_round=2]
 
 Runs the strategies on the same episodes (the evaluation harness's plan for ``--seed``) with
@@ -27,11 +28,10 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from agent.cli import split_names
+from agent.config import EvalConfig
 from agent.env import OrbitEnv
-from agent.evaluate import EvalConfig, plan_episodes, run_episode, summarize
-from agent.policies import make_policy
-from sitl.cli import parse_range
+from agent.evaluate import build_policy, plan_episodes, run_episode, summarize
+from orbit.cli_args import parse_range, split_names
 from trainee.centernet import centre_cell, decode
 from trainee.detector import Detections, View
 from trainee.fast import CenterNetConfig, CenterNetDetector
@@ -154,7 +154,7 @@ def main() -> None:
         for strategy in split_names(args.strategies):
             start = time.perf_counter()
             episodes = [
-                run_episode(strategy, env, make_policy(strategy, env), item) for item in plan
+                run_episode(strategy, env, build_policy(strategy, env), item) for item in plan
             ]
             s = summarize(episodes, args.budget)
             print(

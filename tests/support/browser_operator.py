@@ -4,7 +4,8 @@ It drives Debian's chromium with Playwright exactly as a person would: it waits 
 request in the queue, drags the subject's box on the request canvas (or presses "Not visible"),
 and sends it. The answers come from a truth space looked up by the request's azimuth, which is
 how the field workflow is tested end to end against the simulator (survey, annotate in the
-console, evaluate), and how ``scripts/field_demo.py`` annotates its recorded scenes.
+console, evaluate), and how ``docs/experiments/scripts/field_demo.py`` annotates its recorded
+scenes.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.space import ExplorationSpace
+from orbit.space import ExplorationSpace
 
 CHROMIUM = "/usr/bin/chromium"
 

@@ -1,8 +1,8 @@
 """Builds the base detector's training set from procedural scenes and runs pretraining.
 
-It lives in ``agent`` because it joins the simulator (``sitl``) and the trainee, which must not
-know about each other. Pretraining scenes use seeds from their own range (``SEED_OFFSET``) so that
-they never coincide with the scenes the agent is evaluated on.
+It lives in ``scenes`` because it joins the world generator and the trainee, which knows nothing
+of ours. Pretraining scenes use seeds from their own range (``scenes.seeds.SEED_OFFSET``) so that
+they never coincide with the scenes the agent is trained or evaluated on.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sitl.scene import RenderedOrbit, render_orbit
-from sitl.world import OBSTACLES, SUBJECTS, SceneConfig
+from scenes.scene import RenderedOrbit, render_orbit
+from scenes.seeds import SEED_OFFSET
+from scenes.world import OBSTACLES, SUBJECTS, SceneConfig
 from trainee.centernet import Backbone, Head
 from trainee.pretrain import PretrainConfig, PretrainData, pretrain
 from trainee.size_prior import SizePrior, SizePriorConfig, centre_samples, fit_size_prior
@@ -24,8 +25,6 @@ from trainee.weights import BUILTIN, load_centernet, save_centernet
 
 log = logging.getLogger(__name__)
 
-SEED_OFFSET = 10_000_000
-"""Pretraining scene ``i`` is drawn from seed ``SEED_OFFSET + i``."""
 KINDS = (*SUBJECTS, *OBSTACLES)
 MAX_OBJECTS = 1000
 """Instance ids are ``scene * MAX_OBJECTS + object index``: unique while a scene has fewer."""

@@ -16,9 +16,9 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-import cv2
 import numpy as np
 
+from orbit.jpeg import encode_jpeg
 from trainee.boxes import BoxError, validate_box
 
 PROTOCOL_VERSION = 1
@@ -36,19 +36,6 @@ REJECT_BOX = "bad box"
 
 class ReplyError(ValueError):
     """A reply that is not answered with; ``str()`` starts with one of the ``REJECT_*`` reasons."""
-
-
-def encode_jpeg(image_rgb: np.ndarray, quality: int = 90) -> bytes:
-    """JPEG bytes of an RGB uint8 image (OpenCV wants BGR)."""
-    image = np.asarray(image_rgb)
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"image must be HxWx3 uint8 RGB, got {image.dtype} {image.shape}")
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf.tobytes()
 
 
 def _reject_constant(name: str) -> float:

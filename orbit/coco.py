@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from agent.space import ExplorationSpace
+from orbit.durable import write_json_atomic
+from orbit.space import ExplorationSpace
 from trainee.boxes import BoxError, validate_box, xywh_to_xyxy, xyxy_to_xywh
 
 ANNOTATIONS = "annotations.json"
@@ -96,33 +96,6 @@ def coco_document(
     }
 
 
-def fsync_dir(directory: Path) -> None:
-    """Make a rename in ``directory`` durable (the entry, not just the file, must reach disk)."""
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Replace ``path`` durably: a crash leaves the old file or the new one, never half of one.
-
-    Operator answers are written this way (here and in flight/annotations.py): they are made
-    once, by a person, and cannot be regenerated."""
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
-
-
-def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
-    write_atomic(path, json.dumps(doc, indent=1).encode())
-
-
 def write_space(
     space: ExplorationSpace,
     directory: Path,
@@ -140,7 +113,7 @@ def write_space(
         if not cv2.imwrite(str(directory / name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR)):
             raise OSError(f"could not write {directory / name}")
     path = directory / ANNOTATIONS
-    _write_json_atomic(path, coco_document(space, names, annotated, extras))
+    write_json_atomic(path, coco_document(space, names, annotated, extras), indent=1)
     return path
 
 
@@ -275,5 +248,5 @@ def set_annotation(
     if operator is not None:
         img["annotated_by"] = operator
     doc["annotations"] = sorted(annotations, key=lambda a: a["image_id"])
-    _write_json_atomic(path, doc)
+    write_json_atomic(path, doc, indent=1)
     return doc

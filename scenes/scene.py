@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.space import ExplorationSpace
-from sitl.render import Renderer, shoot, subject_box
-from sitl.world import Scene, SceneConfig, generate_scene
+from orbit.space import ExplorationSpace
+from scenes.render import Renderer, shoot, subject_box
+from scenes.world import Scene, SceneConfig, generate_scene
 
 log = logging.getLogger(__name__)
 

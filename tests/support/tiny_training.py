@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from agent.train import TrainConfig
+from agent.config import TrainConfig
 
 
 def tiny_config(**changes: object) -> TrainConfig:
