@@ -14,7 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from agent.idle import IdleConfig
-from flight.vehicle_args import add_vehicle_arguments, orbit_and_fence, sitl_endpoints
+from flight.vehicle_args import (
+    add_vehicle_arguments,
+    check_vehicle_arguments,
+    orbit_and_fence,
+    sitl_endpoints,
+    sitl_process_config,
+)
 from orbit.cli_args import host_port
 
 log = logging.getLogger(__name__)
@@ -129,13 +135,12 @@ def fly(config: Any) -> dict[str, Any]:
 def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[str, Any]:
     """Start a broker and the simulator, fly against them, stop both."""
     from flight.broker import start_broker
-    from flight.sitl_process import SitlProcessConfig, running_sitl
+    from flight.sitl_process import running_sitl
 
     args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
     with start_broker(broker_kind or args.broker) as broker:  # type: ignore[attr-defined]
-        sitl_cfg = SitlProcessConfig(
-            seed=args.seed,
-            clock_rate=args.clock_rate,
+        sitl_cfg = sitl_process_config(
+            args,
             mqtt=(broker.host, broker.port),
             mission_id=args.mission_id,
             space_out=args.out / "space",
@@ -179,6 +184,7 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error("--steps must be >= 1")
     if args.policy == "oracle":
         parser.error("--policy oracle needs the simulator's future views: not available in flight")
+    check_vehicle_arguments(args, parser)
     if not args.sitl:
         missing = [n for n in ("connect", "subject", "camera") if getattr(args, n) is None]
         if missing:

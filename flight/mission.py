@@ -127,7 +127,7 @@ class Mission:
         self.idle_at: int | None = None
         """The step after which the policy was idle and the orbit ended; None: it never was."""
         self._action = STAY
-        self._prev_view = self.view
+        self._prev_view = self.rules.view
         """The view the current step started at, and what was tracked there (for its log)."""
         self._prev_tracked: np.ndarray | None = None
         self.final: dict[str, Any] | None = None
@@ -136,19 +136,6 @@ class Mission:
         """Operator replies the channel refused: (reason, excerpt)."""
         self.rec: Any = None
         self.annotations: AnnotationLog | None = None
-
-    @property
-    def view(self) -> int:
-        return self.rules.view
-
-    @property
-    def tracked(self) -> np.ndarray | None:
-        return self.rules.tracked
-
-    @property
-    def boxed(self) -> set[int]:
-        """Views trained on with a box, for the observation's label coverage."""
-        return self.rules.boxed
 
     # --- helpers ---
 
@@ -190,9 +177,9 @@ class Mission:
         """The agent's observation, as the environment builds it; the mission's steps are its
         time budget."""
         view84 = cv2.resize(image, (AGENT_SIZE, AGENT_SIZE), interpolation=cv2.INTER_AREA)
-        state = draw_state(view84, self.tracked, dets, AGENT_SIZE / image.shape[1])
-        cfg = self.config
-        return observation(state, cfg.orbit, self.view, self.rules.time, cfg.steps, self.boxed)
+        state = draw_state(view84, self.rules.tracked, dets, AGENT_SIZE / image.shape[1])
+        rules, cfg = self.rules, self.config
+        return observation(state, cfg.orbit, rules.view, rules.time, cfg.steps, rules.boxed)
 
     # --- the flight ---
 
@@ -202,7 +189,7 @@ class Mission:
         if channel is None:
             self.faults.append(f"step {step}: request without an operator channel")
             return
-        az = self.config.orbit.azimuth_deg(self.view)
+        az = self.config.orbit.azimuth_deg(self.rules.view)
         try:
             with self.timings.phase("request"):
                 answer = await channel.request(frame.image, step, az, frame.frame_id)
@@ -250,7 +237,7 @@ class Mission:
         shown = dets.above(DETECTION_THRESHOLD)
         if channel is not None:  # for the operator console; best effort, never raises
             done = {"interactions": self.requests, "training_rounds": self.training_rounds}
-            az = cfg.orbit.azimuth_deg(self.view)
+            az = cfg.orbit.azimuth_deg(self.rules.view)
             with t.phase("status"):
                 await channel.publish_status(frame.image, step, az, shown, ap=self.ap, **done)
         with t.phase("decision"):
@@ -296,7 +283,8 @@ class Mission:
         if pose is not None:
             enu = self.geo.to_enu(pose.lat_deg, pose.lon_deg, pose.alt_amsl_m)
             recording.log_vehicle(rec, step, enu, pose.heading_deg)
-        recording.log_event(rec, step, f"step {step}: {ACTION_NAMES[action]} -> view {self.view}")
+        text = f"step {step}: {ACTION_NAMES[action]} -> view {self.rules.view}"
+        recording.log_event(rec, step, text)
         values = {
             "interactions": float(self.requests),
             "confidence": float(dets.scores.max()) if len(dets) else 0.0,
@@ -312,8 +300,8 @@ class Mission:
         await link.arm_and_takeoff()
         await link.set_gimbal_pitch(cfg.orbit.gimbal_pitch_deg)
         with self.timings.phase("transit"):  # to the first orbit point, not an agent step
-            pose = await link.goto_and_wait(self.geo.waypoint(self.view))
-        self._arrived(-1, self.view, pose)
+            pose = await link.goto_and_wait(self.geo.waypoint(self.rules.view))
+        self._arrived(-1, self.rules.view, pose)
         await self._evaluate()
         async with camera_source(cfg.camera) as cam:
             frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
@@ -321,7 +309,7 @@ class Mission:
             for step in range(cfg.steps):
                 if self.interrupted:  # the cancellation was swallowed on its way: end here
                     raise asyncio.CancelledError("Ctrl-C")
-                self._prev_view, self._prev_tracked = self.view, self.tracked
+                self._prev_view, self._prev_tracked = self.rules.view, self.rules.tracked
                 frame = await self._step(link, cam, channel, step, frame)
                 if idle.update(self._action, self._prev_tracked is not None):
                     self.idle_at = step
@@ -403,7 +391,7 @@ class Mission:
             "accepted_replies": self.accepted,
             "rejected_replies": [list(r) for r in self.rejected],
             "training_rounds": self.training_rounds,
-            "boxed_views": sorted(self.boxed),
+            "boxed_views": sorted(self.rules.boxed),
             "ap": self.ap_history,
             "visited": self.visited,
             "timings": self.timings.summary(),

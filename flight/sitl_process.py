@@ -27,6 +27,7 @@ class SitlProcessConfig:
     """How to start the simulator."""
 
     seed: int = 0
+    """Scene seed of the simulated world."""
     clock_rate: float = 5.0
     """Sim seconds per wall second (faster than the wall for demos and tests)."""
     mqtt: tuple[str, int] | None = None
@@ -41,6 +42,12 @@ class SitlProcessConfig:
     """The simulator's stderr (its log); None: discarded."""
     start_timeout_s: float = 90.0
     """For the JSON line (rendering the exploration space comes first)."""
+
+    def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if not self.clock_rate > 0:
+            raise ValueError(f"clock_rate must be > 0, got {self.clock_rate}")
 
 
 class SitlProcess:

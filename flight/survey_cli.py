@@ -14,7 +14,13 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from flight.vehicle_args import add_vehicle_arguments, orbit_and_fence, sitl_endpoints
+from flight.vehicle_args import (
+    add_vehicle_arguments,
+    check_vehicle_arguments,
+    orbit_and_fence,
+    sitl_endpoints,
+    sitl_process_config,
+)
 
 log = logging.getLogger(__name__)
 
@@ -57,12 +63,11 @@ def sitl_survey_config(args: argparse.Namespace, info: dict, **overrides: Any) -
 
 def survey_sitl(args: argparse.Namespace) -> dict[str, Any]:
     """Start the simulator (its truth in DIR/sitl_truth), survey it, stop it."""
-    from flight.sitl_process import SitlProcessConfig, running_sitl
+    from flight.sitl_process import running_sitl
     from flight.survey import survey
 
-    sitl_cfg = SitlProcessConfig(
-        seed=args.seed,
-        clock_rate=args.clock_rate,
+    sitl_cfg = sitl_process_config(
+        args,
         space_out=args.out / "sitl_truth",
         log_path=args.out / "sitl.log",
     )
@@ -83,13 +88,10 @@ def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     if not args.sitl and len(given) < 3:
         missing = [n for n in ("connect", "subject", "camera") if n not in given]
         parser.error(f"without --sitl, --{' and --'.join(missing)} required")
+    check_vehicle_arguments(args, parser)
     for flag, value, ok, rule in (
-        ("--standoff", args.standoff, args.standoff > 0, "> 0"),
-        ("--elevation", args.elevation, 0 < args.elevation < 90, "in (0, 90)"),
         ("--settle", args.settle, args.settle >= 0, ">= 0"),
         ("--frame-timeout", args.frame_timeout, args.frame_timeout > 0, "> 0"),
-        ("--clock-rate", args.clock_rate, args.clock_rate > 0, "> 0"),
-        ("--seed", args.seed, args.seed >= 0, ">= 0"),
     ):
         if not ok:
             parser.error(f"{flag} must be {rule}, got {value:g}")

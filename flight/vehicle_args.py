@@ -6,6 +6,18 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from flight.geofence import Geofence
+from flight.sitl_process import SitlProcessConfig
+from orbit.cli_args import add_config_flags, config_error, given_values, non_negative_int
+from orbit.geometry import OrbitConfig
+
+SITL_FLAGS = ("seed", "clock_rate")
+"""SitlProcessConfig fields: the simulated scene and its clock."""
+ORBIT_FLAGS = {"distance_m": "--standoff", "elevation_deg": "--elevation"}
+"""OrbitConfig fields, by the flags that set them."""
+FENCE_FLAGS = {"max_radius_m": "--max-radius", "max_altitude_m": "--max-altitude"}
+"""Geofence fields, by the flags that set them."""
+
 
 def subject(text: str) -> tuple[float, float, float]:
     try:
@@ -21,15 +33,12 @@ def add_vehicle_arguments(p: argparse.ArgumentParser, what: str) -> None:
     """Options ``fly`` and ``survey`` share: the simulator, the vehicle, its camera, the orbit
     and the geofence (``what`` names the command's job in the help texts)."""
     p.add_argument("--sitl", action="store_true", help=f"start the simulator and {what} it")
-    p.add_argument("--seed", type=int, default=0, help="SITL scene seed")
-    p.add_argument("--clock-rate", type=float, default=5.0, help="SITL sim seconds per wall s")
+    add_config_flags(p, SitlProcessConfig, SITL_FLAGS, {"seed": non_negative_int})
     p.add_argument("--connect", help="MAVSDK URL, e.g. udpin://0.0.0.0:14540")
     p.add_argument("--subject", type=subject, help="orbit centre LAT,LON,ALT_AMSL")
     p.add_argument("--camera", help="MJPEG URL (http://), RTSP URL, video file or USB index")
-    p.add_argument("--standoff", type=float, default=60.0, help="line-of-sight distance d (m)")
-    p.add_argument("--elevation", type=float, default=30.0, help="elevation theta (deg)")
-    p.add_argument("--max-radius", type=float, default=300.0, help="geofence radius from home")
-    p.add_argument("--max-altitude", type=float, default=120.0, help="geofence height")
+    add_config_flags(p, OrbitConfig, ORBIT_FLAGS, flags=ORBIT_FLAGS)
+    add_config_flags(p, Geofence, FENCE_FLAGS, flags=FENCE_FLAGS)
 
 
 def sitl_endpoints(info: dict) -> dict[str, Any]:
@@ -40,10 +49,25 @@ def sitl_endpoints(info: dict) -> dict[str, Any]:
 
 def orbit_and_fence(args: argparse.Namespace) -> dict[str, Any]:
     """The orbit (--standoff, --elevation) and geofence (--max-radius, --max-altitude)."""
-    from flight.geofence import Geofence
-    from orbit.geometry import OrbitConfig
-
     return {
-        "orbit": OrbitConfig(distance_m=args.standoff, elevation_deg=args.elevation),
-        "fence": Geofence(max_radius_m=args.max_radius, max_altitude_m=args.max_altitude),
+        "orbit": OrbitConfig(**given_values(args, ORBIT_FLAGS)),
+        "fence": Geofence(**given_values(args, FENCE_FLAGS)),
     }
+
+
+def sitl_process_config(args: argparse.Namespace, **values: Any) -> SitlProcessConfig:
+    """The simulator to start (--seed, --clock-rate), with ``values`` for the other fields."""
+    return SitlProcessConfig(**given_values(args, SITL_FLAGS), **values)
+
+
+def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    """Refuse, naming the flag, an orbit, a geofence or a simulator its config refuses."""
+    for names, flags, build in (
+        (ORBIT_FLAGS, ORBIT_FLAGS, OrbitConfig),
+        (FENCE_FLAGS, FENCE_FLAGS, Geofence),
+        (SITL_FLAGS, None, SitlProcessConfig),
+    ):
+        try:
+            build(**given_values(args, names))
+        except ValueError as exc:
+            config_error(parser, exc, names, flags)

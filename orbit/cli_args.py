@@ -158,9 +158,11 @@ def add_config_flags(
     cls: type,
     names: Iterable[str],
     types: dict[str, Callable[[str], Any]] | None = None,
+    flags: dict[str, str] | None = None,
 ) -> None:
     """One flag per named field of the dataclass ``cls``, each defaulting to None; ``types``
-    overrides the annotation's type (e.g. ``positive_int`` for a count)."""
+    overrides the annotation's type (e.g. ``positive_int`` for a count), ``flags`` the flag's
+    name (e.g. ``--standoff`` for ``distance_m``)."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
     docs = field_docs(cls)
     for name in names:
@@ -169,7 +171,9 @@ def add_config_flags(
         default = f.default_factory() if missing else f.default  # type: ignore[misc]
         kind = (types or {}).get(name) or TYPES[str(f.type)]
         text = f"{_first_sentence(docs.get(name, ''))} (default {_shown(default)})"
-        parser.add_argument(flag_of(name), dest=name, type=kind, default=None, help=text)
+        flag = (flags or {}).get(name) or flag_of(name)
+        metavar = flag.removeprefix("--").upper().replace("-", "_")
+        parser.add_argument(flag, dest=name, type=kind, default=None, metavar=metavar, help=text)
 
 
 def given_values(args: argparse.Namespace, names: Iterable[str]) -> dict[str, Any]:
@@ -177,11 +181,17 @@ def given_values(args: argparse.Namespace, names: Iterable[str]) -> dict[str, An
     return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
 
 
-def config_error(parser: argparse.ArgumentParser, exc: ValueError, names: Iterable[str]) -> None:
+def config_error(
+    parser: argparse.ArgumentParser,
+    exc: ValueError,
+    names: Iterable[str],
+    flags: dict[str, str] | None = None,
+) -> None:
     """Report a config's ValueError as an argument error naming the flag at fault (config
-    messages start with the field's name, e.g. "budget must be >= 1")."""
-    field = str(exc).split(" ", 1)[0]
-    flag = flag_of(field) if field in set(names) else "options"
+    messages start with the field's name, e.g. "budget must be >= 1", or with
+    ``Class.field``)."""
+    field = str(exc).split(" ", 1)[0].rsplit(".", 1)[-1]
+    flag = ((flags or {}).get(field) or flag_of(field)) if field in set(names) else "options"
     parser.error(f"{flag}: {exc}")
 
 

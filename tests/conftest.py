@@ -12,6 +12,10 @@ that fails to import fails the tests that use it rather than every test of the s
 - ``browser``, ``page``: headless chromium driven by Playwright. The browser is per module:
   while Playwright's sync API is open it holds the main thread's event loop, so it must not
   outlive the module that needs it (``asyncio.run`` there has to run in another thread).
+
+Tests that start the SITL, fly through MAVSDK, drive the browser, train for real or otherwise
+take more than about 5 s are marked ``slow``: ``pytest -m "not slow"`` is the quick pass, and
+plain ``pytest`` (CI) runs everything.
 """
 
 from __future__ import annotations

@@ -39,6 +39,7 @@ def tiny() -> dict[str, Any]:
     return evaluate(config, progress=False)
 
 
+@pytest.mark.slow
 def test_real_episodes_are_analysed_from_their_scenes(tiny: dict[str, Any]) -> None:
     from agent.behaviour import scene_loader
 

@@ -96,6 +96,7 @@ def drag(page: Any, start: tuple[float, float], end: tuple[float, float]) -> lis
     return [start[0] * width, start[1] * height, end[0] * width, end[1] * height]
 
 
+@pytest.mark.slow
 def test_flight_trains_on_the_box_drawn_in_the_console(tmp_path: Path, page: Any) -> None:
     out, port = tmp_path / "flight", free_port()
     flags = ["--steps", "2", "--policy", "jump7", "--seed", "1", "--clock-rate", "8"]
@@ -128,6 +129,7 @@ def test_flight_trains_on_the_box_drawn_in_the_console(tmp_path: Path, page: Any
     assert summary["timings"]["status"]["count"] == 2
 
 
+@pytest.mark.slow
 def test_not_visible_and_a_late_page_gets_the_queue(drone: Any, page: Any) -> None:
     channel, console, bg = drone
     image = view()
@@ -153,6 +155,7 @@ def test_not_visible_and_a_late_page_gets_the_queue(drone: Any, page: Any) -> No
     assert "not visible" in page.inner_text("#message")
 
 
+@pytest.mark.slow
 def test_malformed_answer_refused_with_reason_then_valid_one_accepted(
     drone: Any, page: Any
 ) -> None:
@@ -191,6 +194,7 @@ def tiny_space(n: int = 3, w: int = 96, h: int = 72) -> ExplorationSpace:
     )
 
 
+@pytest.mark.slow
 def test_annotate_a_scene_through_the_page(tmp_path: Path, page: Any) -> None:
     scene, port = tmp_path / "scene", free_port()
     write_space(tiny_space(), scene, annotated=False)

@@ -358,6 +358,7 @@ def rows(out: Path, log: str = "train") -> list[dict[str, str]]:
         return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in csv.DictReader(f)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stored_state", [False, True])
 def test_resume_after_ctrl_c_continues_exactly(
     tmp_path: Path, monkeypatch, stored_state: bool
@@ -406,6 +407,7 @@ def test_resume_after_ctrl_c_continues_exactly(
         train(config, tmp_path / "b", progress=False)
 
 
+@pytest.mark.slow
 def test_a_run_from_before_added_fields_resumes_as_it_was(tmp_path: Path) -> None:
     # A checkpoint written before TrainConfig.stored_state, time_input, decoys and the guided
     # defaults existed trained without them: `curiosity train --resume` goes on that way, not
@@ -438,6 +440,7 @@ def episode_returns(env: OrbitEnv, policy, space, seeds: range) -> list[float]:
     return out
 
 
+@pytest.mark.slow
 def test_training_beats_random_on_an_easy_scene(tmp_path: Path) -> None:
     # Scene 4242 without obstacles, with w_p = 0.2: a request costs 0.8 while the learning
     # reward of a step is at most 0.2, so every request loses and the best policy never asks,
@@ -508,6 +511,7 @@ def test_stay_is_masked_where_nothing_is_tracked() -> None:
     assert t.tolist() == [-0.5, 2.5]
 
 
+@pytest.mark.slow
 def test_the_policy_never_asks_twice_at_a_view_without_moving() -> None:
     # A network that always values asking highest, then moving right, in the real environment
     # on a real scene: it asks once at each view and moves on; with repeat_asks it only asks.
@@ -537,6 +541,7 @@ def test_the_policy_never_asks_twice_at_a_view_without_moving() -> None:
     assert set(actions(AgentPolicy(eager, repeat_asks=True))) == {REQUEST}
 
 
+@pytest.mark.slow
 def test_export_keeps_only_the_policy(tmp_path: Path) -> None:
     from agent.checkpoint import POLICY_KEYS, export_policy, load_checkpoint
 

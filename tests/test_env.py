@@ -31,6 +31,7 @@ def env() -> OrbitEnv:
     return OrbitEnv(EnvConfig(budget=12, max_steps=30), detector=RecordingDetector())
 
 
+@pytest.mark.slow
 def test_registered_and_passes_the_gymnasium_checker() -> None:
     e = gym.make(ENV_ID, config=EnvConfig(budget=5, max_steps=10))
     check_env(e.unwrapped, skip_render_check=True)

@@ -114,6 +114,7 @@ def tiny() -> dict[str, Any]:
     return evaluate(config, progress=False)
 
 
+@pytest.mark.slow
 def test_tiny_run_is_sane(tiny: dict[str, Any]) -> None:
     s = tiny["strategies"]
     assert list(s) == ["orbit", "jump7", "random"]
@@ -132,6 +133,7 @@ def test_tiny_run_is_sane(tiny: dict[str, Any]) -> None:
     assert s["orbit"]["P_0"] == s["jump7"]["P_0"] == s["random"]["P_0"]
 
 
+@pytest.mark.slow
 def test_writers_produce_schema_table_and_plots(tiny: dict[str, Any], tmp_path: Path) -> None:
     write_results(tiny, tmp_path)
     doc = json.loads((tmp_path / "results.json").read_text())
@@ -150,6 +152,7 @@ def test_writers_produce_schema_table_and_plots(tiny: dict[str, Any], tmp_path: 
         assert data.startswith(b"\x89PNG") and len(data) > 5000
 
 
+@pytest.mark.slow
 def test_workers_give_the_same_results() -> None:
     from agent.evaluate import evaluate
 
@@ -225,8 +228,13 @@ def test_command_runs_recorded_scenes_from_evenly_spaced_starts(
 
 
 def test_default_strategies_are_the_baselines() -> None:
+    """Options not given take EvalConfig's defaults (the paper's baselines, T = 100)."""
+    from agent.cli import EVAL_FLAGS
     from agent.policies import BASELINES
     from curiosity_cli import build_parser
+    from orbit.cli_args import given_values
 
-    args = build_parser().parse_args(["evaluate", "--out", "x"])
-    assert args.strategies == ",".join(BASELINES) and args.budget == EvalConfig().budget
+    args = build_parser().parse_args(["evaluate", "--out", "x", "--budget", "240"])
+    config = EvalConfig(**given_values(args, EVAL_FLAGS))
+    assert config.strategies == BASELINES and config.budget == 240
+    assert config.episodes == EvalConfig().episodes and config.max_steps == 960

@@ -23,9 +23,12 @@ from tests.support.browser_operator import CHROMIUM, answer_requests, open_conso
 from trainee.boxes import iou
 
 pytest.importorskip("playwright.sync_api")
-pytestmark = pytest.mark.skipif(
-    not Path(CHROMIUM).exists(), reason="chromium not installed (scripts/install.sh --test)"
-)
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not Path(CHROMIUM).exists(), reason="chromium not installed (scripts/install.sh --test)"
+    ),
+]
 
 
 def test_survey_annotate_in_the_console_then_evaluate(

@@ -68,6 +68,7 @@ def _check_orbit(summary: dict[str, Any]) -> None:
         assert v["heading_error_deg"] <= 5.0, v
 
 
+@pytest.mark.slow
 def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
     out = tmp_path / "flight"
     args = _args(out, "--steps", "12", "--policy", "jump7", "--seed", "1", "--clock-rate", "8")
@@ -103,6 +104,7 @@ def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
     assert "/metrics/ap" in steps
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not MosquittoBroker.available(), reason="mosquitto not installed")
 def test_silent_operator_times_out_and_mission_continues(tmp_path: Path) -> None:
     out = tmp_path / "silent"
@@ -128,6 +130,7 @@ def test_silent_operator_times_out_and_mission_continues(tmp_path: Path) -> None
     _check_orbit(summary)
 
 
+@pytest.mark.slow
 def test_geofence_refuses_before_arming(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "fence"
     status = main(
@@ -153,6 +156,7 @@ def test_geofence_refuses_before_arming(tmp_path: Path, capsys: pytest.CaptureFi
     assert any("GeofenceError" in f for f in summary["faults"])
 
 
+@pytest.mark.slow
 def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path, start_sitl: Any) -> None:
     out = tmp_path / "killed"
     sitl = start_sitl(seed=2, clock_rate=8.0, space_out=out / "space")
@@ -187,6 +191,7 @@ def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path, start_sitl: Any) ->
     assert not math.isnan(summary["visited"][-1]["radius_m"])
 
 
+@pytest.mark.slow
 def test_telemetry_stops_mid_mission_detected_and_ends_safely(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, demo_broker: Any, start_sitl: Any
 ) -> None:
@@ -281,6 +286,7 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
     assert len(list((out / "annotations" / "images").iterdir())) == len(answers)
 
 
+@pytest.mark.slow
 def test_ctrl_c_returns_and_lands(tmp_path: Path) -> None:
     out = tmp_path / "interrupted"
     flags = ["--clock-rate", "8", "--steps", "30", "--policy", "orbit", "--out", str(out)]
@@ -311,6 +317,7 @@ def test_ctrl_c_returns_and_lands(tmp_path: Path) -> None:
     assert steps["/camera/image"] == list(range(summary["steps"]))
 
 
+@pytest.mark.slow
 def test_hostile_replies_are_rejected_never_trained_on(tmp_path: Path) -> None:
     out = tmp_path / "hostile"
     bad = "bad_json,nan,outside,unknown_id,negative_size,duplicate"
@@ -349,6 +356,7 @@ class Dither:
         return LEFT if self.k % 2 else RIGHT
 
 
+@pytest.mark.slow
 def test_an_idle_policy_ends_the_orbit_early_and_lands(tmp_path: Path, start_sitl: Any) -> None:
     out = tmp_path / "idle"
     sitl = start_sitl(seed=3, clock_rate=8.0, space_out=out / "space")

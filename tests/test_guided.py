@@ -139,6 +139,7 @@ def tiny(**changes: object) -> TrainConfig:
     return tiny_config(**{**base, **changes})
 
 
+@pytest.mark.slow
 def test_guided_episodes_follow_the_rule_and_a_warm_start_keeps_the_network(
     tmp_path: Path,
 ) -> None:

@@ -103,6 +103,7 @@ def test_a_dithering_episode_trains_nothing_once_idle() -> None:
     assert len(set(p[lost:])) == 1  # moves with nothing tracked train nothing
 
 
+@pytest.mark.slow
 def test_strategies_that_sweep_the_orbit_are_never_idle() -> None:
     results = evaluate(
         EvalConfig(strategies=("orbit", "jump7"), episodes=2, budget=30), progress=False

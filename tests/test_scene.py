@@ -44,6 +44,7 @@ def test_views_are_square_at_both_resolutions_and_aimed_at_the_subject() -> None
         assert np.abs(centres - 48).max() < 12, (subject, centres)
 
 
+@pytest.mark.slow
 def test_obstacles_hide_the_subject_in_some_views() -> None:
     config = SceneConfig(n_obs=(15, 20))
     partly = hidden = 0

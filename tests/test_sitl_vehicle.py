@@ -266,6 +266,7 @@ def test_commands_are_acked_and_bad_ones_refused() -> None:
         wait_pose(mv, gcs, lambda p: not p.armed, 10.0)
 
 
+@pytest.mark.slow
 def test_failsafe_without_ground_station_heartbeats() -> None:
     cfg = VehicleConfig(clock_rate=8.0, gcs_timeout_s=0.5, failsafe_rtl_after_s=5.0,
                         rtl_altitude_m=8.0, takeoff_alt_m=5.0)  # fmt: skip
@@ -380,6 +381,7 @@ async def mavsdk_flight(mv: MavlinkVehicle) -> dict[str, float]:
         drone.destroy()
 
 
+@pytest.mark.slow
 def test_mavsdk_flies_the_vehicle() -> None:
     cfg = VehicleConfig(clock_rate=8.0)
     with MavlinkVehicle(cfg) as mv:

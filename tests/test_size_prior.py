@@ -82,6 +82,7 @@ def _samples(backbone: Backbone, seeds: range) -> tuple[torch.Tensor, torch.Tens
     return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs])
 
 
+@pytest.mark.slow
 def test_fitting_learns_sizes_that_hold_on_other_scenes(base) -> None:
     """Real gradient steps on the base backbone's features of four rendered scenes: the fitted
     prior sizes the objects of two other scenes better than a constant (the mean size) does."""
@@ -108,6 +109,7 @@ def space(rendered: Rendered):
     return rendered.space(SceneConfig(), 101)  # a scene of tests/test_trainee_fast.py too
 
 
+@pytest.mark.slow
 def test_held_sizes_come_from_the_prior_and_learnt_sizes_from_the_head(space) -> None:
     """Training does not depend on the prior, so two detectors, with and without it, train
     alike: the same scores always, the prior's boxes while sizes are held, and the same boxes

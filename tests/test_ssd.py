@@ -46,6 +46,7 @@ def test_is_a_detector(detector: SSDDetector) -> None:
     assert isinstance(detector, Detector)
 
 
+@pytest.mark.slow
 def test_loss_falls_and_detections_are_well_formed(detector: SSDDetector) -> None:
     detector.reset()
     image = _scene()
@@ -71,6 +72,7 @@ def test_loss_falls_and_detections_are_well_formed(detector: SSDDetector) -> Non
     assert np.all(high.scores >= 0.2)
 
 
+@pytest.mark.slow
 def test_reset_restores_initial_weights(detector: SSDDetector) -> None:
     detector.reset()
     initial = _snapshot(detector.model)
@@ -81,6 +83,7 @@ def test_reset_restores_initial_weights(detector: SSDDetector) -> None:
     _assert_state_equal(_snapshot(detector.model), initial)
 
 
+@pytest.mark.slow
 def test_negative_round_trains(detector: SSDDetector) -> None:
     # Stock torchvision gives an image without boxes zero loss; ours must still learn from it.
     detector.reset()
@@ -101,6 +104,7 @@ def test_malformed_box_raises(detector: SSDDetector) -> None:
         detector.training_round(image, np.array([200.0, 200.0, 250.0, 250.0]))
 
 
+@pytest.mark.slow
 def test_bad_weights_raise_naming_the_file(tmp_path: Path, detector: SSDDetector) -> None:
     missing = tmp_path / "missing.pt"
     with pytest.raises(WeightsError, match=r"missing\.pt"):
@@ -122,6 +126,7 @@ def test_bad_weights_raise_naming_the_file(tmp_path: Path, detector: SSDDetector
         SSDDetector(SSDConfig(weights=str(wrong_keys)))
 
 
+@pytest.mark.slow
 def test_weights_round_trip(tmp_path: Path, detector: SSDDetector) -> None:
     detector.reset()
     path = tmp_path / "base.pt"

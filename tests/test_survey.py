@@ -46,6 +46,7 @@ def surveyed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     }
 
 
+@pytest.mark.slow
 def test_survey_flies_every_view_and_lands(surveyed: dict[str, Any]) -> None:
     line, doc = surveyed["line"], surveyed["doc"]
     assert line["views"] == 30 and line["out"] == str(surveyed["dir"])
@@ -68,6 +69,7 @@ def test_survey_flies_every_view_and_lands(surveyed: dict[str, Any]) -> None:
     assert {"lat_deg", "lon_deg", "alt_amsl_m"} <= info["subject"].keys()
 
 
+@pytest.mark.slow
 def test_surveyed_views_match_the_simulators_rendered_views(surveyed: dict[str, Any]) -> None:
     views = read_space(surveyed["dir"], require_annotated=False).views.astype(np.int16)
     truth = surveyed["truth"].views.astype(np.int16)
@@ -77,6 +79,7 @@ def test_surveyed_views_match_the_simulators_rendered_views(surveyed: dict[str, 
     assert (same < 0.3 * opposite).all(), (same.round(1), opposite.round(1))
 
 
+@pytest.mark.slow
 def test_unannotated_survey_is_refused_then_evaluates_once_annotated(
     surveyed: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -106,6 +109,7 @@ def test_unannotated_survey_is_refused_then_evaluates_once_annotated(
     assert [e["start_view"] for e in episodes] == [0, 15]
 
 
+@pytest.mark.slow
 def test_dead_camera_or_fence_refuses_before_arming(
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -133,8 +137,8 @@ def test_dead_camera_or_fence_refuses_before_arming(
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--sitl", "--standoff", "0"], "--standoff must be > 0"),
-        (["--sitl", "--elevation", "90"], "--elevation must be in (0, 90)"),
+        (["--sitl", "--standoff", "0"], "--standoff: OrbitConfig.distance_m must be > 0"),
+        (["--sitl", "--elevation", "90"], "--elevation: OrbitConfig.elevation_deg must be in"),
         (["--sitl", "--settle", "-1"], "--settle must be >= 0"),
         (["--subject", "1,2"], "--subject: expected LAT,LON,ALT_AMSL"),
         (["--connect", "udpin://0.0.0.0:14540"], "--subject and --camera required"),
@@ -149,6 +153,7 @@ def test_bad_arguments_exit_2_naming_them(
     assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_survey_directory_is_never_overwritten(
     surveyed: dict[str, Any], capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -207,6 +212,7 @@ def test_per_image_extras_are_written_kept_by_answers_and_never_clash(tmp_path: 
         write_space(space, tmp_path / "t", extras=[{"azimuth_deg": 1.0}] * 30)
 
 
+@pytest.mark.slow
 def test_a_survey_cut_short_keeps_what_it_captured(tmp_path: Path, start_sitl: Any) -> None:
     """The vehicle vanishes mid-orbit: the error names the link, the frames flown stay."""
     import asyncio

@@ -105,6 +105,7 @@ def test_same_seed_same_training(detector, spaces) -> None:
     assert curves[0] == curves[1]
 
 
+@pytest.mark.slow
 def test_per_view_replay_keeps_the_labels_through_many_rounds_elsewhere(spaces) -> None:
     """Five labelled views, then 40 "no subject" rounds on one obstructed view (a drone that
     stays and asks there): a replay of the last 16 events holds only those negatives and the
@@ -168,6 +169,7 @@ def subject_iou(det: CenterNetDetector, space, views) -> float:
     return float(np.mean(fits))
 
 
+@pytest.mark.slow
 def test_sizes_learnt_from_one_view_fit_the_other_views_worse(spaces) -> None:
     """One labelled view and 60 rounds on it (the sparse labelling the agent is for): a box
     branch trained on those rounds fits that view's size, and on the other 29 views its
@@ -186,6 +188,7 @@ def test_sizes_learnt_from_one_view_fit_the_other_views_worse(spaces) -> None:
     assert np.mean(fit[CenterNetConfig().box_views]) > np.mean(fit[0]) + 0.03, fit
 
 
+@pytest.mark.slow
 def test_sizes_learnt_from_labels_all_round_fit_better(spaces) -> None:
     """Two laps of labels (orbit's labelling): once enough views have boxes the box branch
     learns, and its boxes fit the subject better than the head's pretrained regression kept
@@ -205,6 +208,7 @@ def test_sizes_learnt_from_labels_all_round_fit_better(spaces) -> None:
     assert np.mean(learnt) > np.mean(kept) + 0.01, fit
 
 
+@pytest.mark.slow
 def test_the_size_prior_fits_the_subject_better_than_the_head_branch(spaces) -> None:
     """Sizes held (one labelled view, 60 rounds on it; and two laps of labels with
     ``box_views`` above the number of views): the size prior's boxes on the subject overlap the

@@ -36,6 +36,7 @@ def test_each_update_moves_the_average_a_share_of_the_way() -> None:
     assert all(torch.all(p == 7.0) for p in averages.networks["0.9"].parameters())
 
 
+@pytest.mark.slow
 def test_averages_change_nothing_learned_and_are_snapshot_and_exported(tmp_path: Path) -> None:
     plain = torch.load(train(tiny_config(averages=()), tmp_path / "plain", progress=False),
                        weights_only=True)  # fmt: skip

@@ -4,7 +4,7 @@
 
 For each seed: ``curiosity survey --sitl`` flies the orbit once and records its 30 views;
 ``curiosity annotate`` serves the operator console, where a scripted person in headless chromium
-(tests/browser_operator.py) boxes the subject of every view from the simulator's truth. Then
+(tests/support/browser_operator.py) boxes the subject of every view from the simulator's truth. Then
 ``curiosity evaluate --scenes ... --starts 5 --budget 240`` runs every strategy from the same
 evenly spaced start views (3 scenes x 5 starts, as the paper's real-imagery table). A scene
 already surveyed and annotated is reused, so the script resumes where it stopped.
