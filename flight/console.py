@@ -42,7 +42,14 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from flight.operator import OperatorConfig
-from orbit.protocol import PROTOCOL_VERSION, REJECT_UNKNOWN, ReplyError, parse_reply, reply_box
+from orbit.protocol import (
+    PROTOCOL_VERSION,
+    REJECT_UNKNOWN,
+    ReplyError,
+    parse_message,
+    parse_reply,
+    reply_box,
+)
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +71,8 @@ class ConsoleConfig:
     """``operator`` of a reply whose page gave no name (kept in the annotation log)."""
     max_pending: int = 256
     """Requests kept for late pages; the oldest is dropped beyond (a drone waits far less)."""
+    max_pending_bytes: int = 64 * 1024 * 1024
+    """Bound on the requests' images kept together; the oldest are dropped beyond."""
     send_timeout_s: float = 5.0
     """Bound on one MQTT publish or WebSocket send."""
     reconnect_s: float = 2.0
@@ -74,8 +83,12 @@ class ConsoleConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be in [0, 65535], got {self.port}")
-        if self.max_pending < 1 or self.send_timeout_s <= 0 or self.reconnect_s <= 0:
-            raise ValueError("max_pending, send_timeout_s and reconnect_s must be positive")
+        if min(self.max_pending, self.max_pending_bytes) < 1 or min(
+            self.send_timeout_s, self.reconnect_s
+        ) <= 0:
+            raise ValueError(
+                "max_pending, max_pending_bytes, send_timeout_s and reconnect_s must be positive"
+            )
 
 
 @dataclass
@@ -230,8 +243,10 @@ class Console:
                 )
             except (aiomqtt.MqttError, TimeoutError) as exc:
                 raise ReplyError(f"not sent: {exc} (the answer is kept; try again)") from exc
-        except ReplyError as exc:
-            reason = str(exc)
+        except Exception as exc:  # ReplyError, or a fault of ours: the page hears either way
+            reason = str(exc) if isinstance(exc, ReplyError) else f"not handled ({exc!r})"
+            if not isinstance(exc, ReplyError):
+                log.exception("console: an answer could not be handled")
             excerpt = raw[:160].decode("utf-8", errors="replace")
             self.refused.append((reason, excerpt))
             log.warning("console refused an answer: %s; %r", reason, excerpt)
@@ -276,15 +291,20 @@ class Console:
             await asyncio.sleep(self.config.reconnect_s)
 
     def _on_mqtt(self, topic: str, payload: bytes) -> None:
-        op = self.config.operator
+        """One broker message; whatever it holds, it is handled or ignored, never raised."""
         try:
-            doc = json.loads(payload)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            log.warning("console: unreadable message on %s (%s)", topic, exc)
+            doc = parse_message(payload)
+        except ValueError as exc:
+            log.warning("console: ignoring a message on %s (%s)", topic, exc)
             return
-        if not isinstance(doc, dict) or doc.get("version") != PROTOCOL_VERSION:
-            log.warning("console: ignoring a message on %s that is not protocol version 1", topic)
-        elif topic == op.request_topic:
+        try:
+            self._dispatch(topic, doc)
+        except Exception:  # a fault of ours must not let a message end the MQTT task
+            log.exception("console: a message on %s could not be handled", topic)
+
+    def _dispatch(self, topic: str, doc: dict[str, Any]) -> None:
+        op = self.config.operator
+        if topic == op.request_topic:
             self._on_request(doc)
         elif topic == op.status_topic:
             self._status = _dumps("status", status=doc)
@@ -304,11 +324,16 @@ class Console:
             deadline = time.monotonic() + float(timeout)
         waiting = _Waiting(doc, deadline)
         self._waiting[doc["request_id"]] = waiting
-        while len(self._waiting) > self.config.max_pending:
+        while len(self._waiting) > self.config.max_pending or (
+            len(self._waiting) > 1 and self._waiting_bytes() > self.config.max_pending_bytes
+        ):
             dropped, _ = self._waiting.popitem(last=False)
             self._broadcast(_dumps("withdrawn", request_id=dropped, reason="too many waiting"))
         log.info("request %s (step %s) for the operator", doc["request_id"], doc.get("step"))
         self._broadcast(self._request_message(waiting))
+
+    def _waiting_bytes(self) -> int:
+        return sum(len(w.request["image_jpeg_b64"]) for w in self._waiting.values())
 
     def _on_reply(self, doc: dict[str, Any]) -> None:
         """Another operator (or this console) answered: take the request off every page."""

@@ -133,7 +133,9 @@ class Mission:
         self.final: dict[str, Any] | None = None
         """The vehicle's last known state: armed, landed."""
         self.rejected: list[tuple[str, str]] = []
-        """Operator replies the channel refused: (reason, excerpt)."""
+        """Operator replies the channel refused, the first ones: (reason, excerpt)."""
+        self.rejected_count = 0
+        """All operator replies the channel refused."""
         self.rec: Any = None
         self.annotations: AnnotationLog | None = None
 
@@ -371,6 +373,7 @@ class Mission:
                         await self._with_link(channel)
                     finally:
                         self.rejected = list(channel.rejected)
+                        self.rejected_count = channel.rejected_count
         except BaseExceptionGroup as group:  # the TaskGroup's: raise what actually happened
             raise _leaf(group) from group
         finally:
@@ -390,6 +393,7 @@ class Mission:
             "requests": self.requests,
             "accepted_replies": self.accepted,
             "rejected_replies": [list(r) for r in self.rejected],
+            "rejected_count": self.rejected_count,
             "training_rounds": self.training_rounds,
             "boxed_views": sorted(self.rules.boxed),
             "ap": self.ap_history,

@@ -52,6 +52,9 @@ log = logging.getLogger(__name__)
 NODELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 """Nagle's algorithm adds ~40 ms each way to small MQTT packets on loopback; turn it off."""
 EXCERPT_CHARS = 160
+REJECTED_SAMPLES = 100
+"""Rejected replies kept (and logged at WARNING) in full; later ones are only counted, so a
+flood of hostile messages costs neither memory nor log space."""
 STATUS_TIMEOUT_S = 1.0  # a status is stale by the next step; never hold the flight up for one
 _FORGET_AFTER = 4096  # ids of finished requests kept to tell late/duplicate from unknown
 
@@ -177,12 +180,14 @@ class OperatorChannel:
 
     Use as ``async with OperatorChannel(config) as channel: answer = await channel.request(...)``.
     Several requests may be in flight at once. :attr:`rejected` lists ``(reason, excerpt)`` for
-    every reply that was not used; :attr:`accepted` counts those that were.
+    the first :data:`REJECTED_SAMPLES` replies that were not used and :attr:`rejected_count`
+    counts them all; :attr:`accepted` counts those that were used.
     """
 
     def __init__(self, config: OperatorConfig) -> None:
         self.config = config
         self.rejected: list[tuple[str, str]] = []
+        self.rejected_count = 0
         self.accepted = 0
         self._client: aiomqtt.Client | None = None
         self._reader: asyncio.Task[None] | None = None
@@ -326,9 +331,13 @@ class OperatorChannel:
             self._finished.popitem(last=False)
 
     def _reject(self, reason: str, payload: bytes) -> None:
-        excerpt = _excerpt(payload)
-        self.rejected.append((reason, excerpt))
-        log.warning("rejected operator reply: %s; payload %r", reason, excerpt)
+        self.rejected_count += 1
+        if len(self.rejected) < REJECTED_SAMPLES:
+            excerpt = _excerpt(payload)
+            self.rejected.append((reason, excerpt))
+            log.warning("rejected operator reply: %s; payload %r", reason, excerpt)
+        elif self.rejected_count % 1000 == 0:
+            log.warning("%d operator replies rejected so far", self.rejected_count)
 
     def handle_reply(self, payload: bytes) -> OperatorAnswer | None:
         """Validate one reply and resolve its request; returns the answer, or None if rejected."""
@@ -347,6 +356,10 @@ class OperatorChannel:
             box = reply_box(doc, pending.request["width"], pending.request["height"])
         except ReplyError as exc:
             self._reject(str(exc), payload)
+            return None
+        except Exception as exc:  # a fault of ours must not let a payload end the reader
+            log.exception("operator reply handling failed")
+            self._reject(f"{REJECT_JSON}: unhandled {type(exc).__name__}", payload)
             return None
         answer = OperatorAnswer(
             request_id=request_id,

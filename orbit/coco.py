@@ -16,14 +16,15 @@ every evaluation run on it.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+from PIL import Image
 
+from orbit.bounded_json import JSONLimitError, loads
 from orbit.durable import write_json_atomic
 from orbit.space import ExplorationSpace
 from trainee.boxes import BoxError, validate_box, xywh_to_xyxy, xyxy_to_xywh
@@ -31,6 +32,14 @@ from trainee.boxes import BoxError, validate_box, xywh_to_xyxy, xyxy_to_xywh
 ANNOTATIONS = "annotations.json"
 IMAGE_DIR = "images"
 CATEGORY = {"id": 1, "name": "subject", "supercategory": "object"}
+MAX_DOCUMENT_BYTES = 32 * 1024 * 1024
+"""Largest annotations.json read (30 views take about 10 kB; a long survey a few MB)."""
+MAX_DOCUMENT_DEPTH = 8
+"""COCO nests objects in lists in objects a few levels deep, no more."""
+MAX_VIEW_BYTES = 64 * 1024 * 1024
+"""Largest view file read."""
+MAX_VIEW_PIXELS = 4096 * 4096
+"""Largest view decoded (a 4K frame has 8.3 million pixels), checked from the file's header."""
 
 
 class RecordingError(ValueError):
@@ -123,15 +132,77 @@ def _require(cond: bool, path: Path, message: str) -> None:
 
 
 def read_document(directory: Path) -> dict[str, Any]:
-    """The parsed ``annotations.json`` of a scene directory (only its JSON is checked here)."""
+    """The parsed ``annotations.json`` of a scene directory, its size, nesting and the types of
+    its images and annotations checked (:func:`check_document`)."""
     path = Path(directory) / ANNOTATIONS
     _require(path.is_file(), path, "missing (not a scene directory?)")
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        size = path.stat().st_size
+        _require(size <= MAX_DOCUMENT_BYTES, path, f"{size} bytes (at most {MAX_DOCUMENT_BYTES})")
+        doc = loads(path.read_bytes(), max_bytes=MAX_DOCUMENT_BYTES, max_depth=MAX_DOCUMENT_DEPTH)
+    except (OSError, JSONLimitError) as exc:
         raise RecordingError(f"{path}: not valid JSON ({exc})") from exc
-    _require(isinstance(doc, dict), path, "top level must be an object")
+    check_document(doc, path)
     return doc
+
+
+def _is_int(value: Any) -> bool:
+    return type(value) is int
+
+
+def check_document(doc: Any, path: Path) -> None:
+    """Raise :class:`RecordingError` unless ``doc`` has COCO's shape as this project writes it:
+    ``images`` a list of objects with an integer ``id``, a relative ``file_name`` and a finite
+    ``azimuth_deg``; ``annotations`` a list of objects with an integer ``image_id``."""
+    _require(isinstance(doc, dict), path, "top level must be an object")
+    images, annotations = doc.get("images", []), doc.get("annotations", [])
+    _require(isinstance(images, list), path, "'images' must be a list")
+    _require(isinstance(annotations, list), path, "'annotations' must be a list")
+    for k, img in enumerate(images):
+        where = f"images[{k}]"
+        _require(isinstance(img, dict), path, f"{where} must be an object")
+        for key in ("id", "file_name", "azimuth_deg"):
+            _require(key in img, path, f"{where} lacks '{key}'")
+        _require(_is_int(img["id"]), path, f"{where}.id must be an integer")
+        name = img["file_name"]
+        _require(
+            isinstance(name, str) and 0 < len(name) <= 255, path, f"{where}.file_name bad"
+        )
+        parts = Path(name).parts
+        _require(
+            not Path(name).is_absolute() and ".." not in parts and "\\" not in name,
+            path,
+            f"{where}.file_name {name!r} must be a path inside the scene directory",
+        )
+        az = img["azimuth_deg"]
+        _require(
+            type(az) in (int, float) and math.isfinite(az), path, f"{where}.azimuth_deg bad"
+        )
+    for k, ann in enumerate(annotations):
+        where = f"annotations[{k}]"
+        _require(isinstance(ann, dict), path, f"{where} must be an object")
+        _require(_is_int(ann.get("image_id")), path, f"{where}.image_id must be an integer")
+
+
+def _read_view(directory: Path, name: str, where: str) -> np.ndarray:
+    """A view's RGB pixels, after checking that its file lies inside ``directory`` (no link
+    out) and that its size and pixel count, read from the header, are within bounds."""
+    file = directory / name
+    _require(file.is_file(), file, f"missing view ({where})")
+    inside = file.resolve().is_relative_to(directory.resolve())
+    _require(inside, file, f"resolves outside the scene directory ({where})")
+    size = file.stat().st_size
+    _require(size <= MAX_VIEW_BYTES, file, f"{size} bytes (at most {MAX_VIEW_BYTES}; {where})")
+    try:
+        with Image.open(file) as header:  # reads the header only
+            width, height = header.size
+    except (OSError, ValueError, Image.DecompressionBombError) as exc:
+        raise RecordingError(f"{file}: unreadable image ({where}: {exc})") from exc
+    pixels = width * height
+    _require(pixels <= MAX_VIEW_PIXELS, file, f"{width}x{height} pixels is too large ({where})")
+    bgr = cv2.imread(str(file), cv2.IMREAD_COLOR)
+    _require(bgr is not None, file, f"unreadable image ({where})")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def unannotated(doc: dict[str, Any]) -> list[dict[str, Any]]:
@@ -157,25 +228,17 @@ def read_space(directory: Path, require_annotated: bool = True) -> ExplorationSp
     size: tuple[int, int] | None = None
     for k, img in enumerate(images):
         where = f"images[{k}]"
-        _require(isinstance(img, dict), path, f"{where} must be an object")
-        for key in ("id", "file_name", "azimuth_deg"):
-            _require(key in img, path, f"{where} lacks '{key}'")
         _require(img["id"] not in by_id, path, f"{where} repeats image id {img['id']}")
         az = img["azimuth_deg"]
-        _require(
-            isinstance(az, int | float) and math.isfinite(az), path, f"{where}.azimuth_deg bad"
-        )
-        file = directory / str(img["file_name"])
-        _require(file.is_file(), file, f"missing view ({where})")
-        bgr = cv2.imread(str(file), cv2.IMREAD_COLOR)
-        _require(bgr is not None, file, f"unreadable image ({where})")
-        h, w = bgr.shape[:2]
+        view = _read_view(directory, img["file_name"], where)
+        h, w = view.shape[:2]
         if size is None:
             size = (h, w)
+        file = directory / img["file_name"]
         _require((h, w) == size, file, f"is {w}x{h} but earlier views are {size[1]}x{size[0]}")
         vis = img.get("visible_fraction")
         _require(
-            vis is None or (isinstance(vis, int | float) and 0.0 <= vis <= 1.0),
+            vis is None or (type(vis) in (int, float) and 0.0 <= vis <= 1.0),
             path,
             f"{where}.visible_fraction must be null or in [0, 1]",
         )
@@ -183,7 +246,7 @@ def read_space(directory: Path, require_annotated: bool = True) -> ExplorationSp
             isinstance(img.get("annotated", True), bool), path, f"{where}.annotated not a boolean"
         )
         by_id[img["id"]] = k
-        views.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        views.append(view)
         azimuths.append(float(az) % 360.0)
         fractions.append(math.nan if vis is None else float(vis))
     waiting = [str(img["file_name"]) for img in unannotated(doc)]
@@ -200,7 +263,6 @@ def read_space(directory: Path, require_annotated: bool = True) -> ExplorationSp
     boxes = np.full((len(images), 4), np.nan)
     for k, ann in enumerate(doc.get("annotations", [])):
         where = f"annotations[{k}]"
-        _require(isinstance(ann, dict) and "image_id" in ann, path, f"{where} lacks 'image_id'")
         idx = by_id.get(ann["image_id"])
         _require(idx is not None, path, f"{where} refers to unknown image {ann['image_id']}")
         assert idx is not None

@@ -10,7 +10,6 @@ One implementation means the console can never accept what the drone would refus
 from __future__ import annotations
 
 import base64
-import json
 import math
 import time
 from collections.abc import Sequence
@@ -18,10 +17,21 @@ from typing import Any
 
 import numpy as np
 
+from orbit.bounded_json import JSONLimitError, loads
 from orbit.jpeg import encode_jpeg
 from trainee.boxes import BoxError, validate_box
 
 PROTOCOL_VERSION = 1
+MAX_REPLY_BYTES = 4096
+"""A reply is a few short fields; anything longer is refused before it is decoded."""
+MAX_REPLY_DEPTH = 2
+"""A reply is an object holding one list (the box)."""
+MAX_TEXT_CHARS = 64
+"""Longest request_id (a UUID has 36) and operator name."""
+MAX_MESSAGE_BYTES = 8 * 1024 * 1024
+"""Longest request or status message (they carry a JPEG view) the console reads."""
+MAX_MESSAGE_DEPTH = 4
+"""Requests and status messages nest no deeper than a list of detection lists."""
 STATUS_MAX_DETECTIONS = 20
 """The strongest detections carried by a status message (the page draws them; more is clutter)."""
 
@@ -38,31 +48,40 @@ class ReplyError(ValueError):
     """A reply that is not answered with; ``str()`` starts with one of the ``REJECT_*`` reasons."""
 
 
-def _reject_constant(name: str) -> float:
-    raise ReplyError(f"{REJECT_JSON}: non-standard constant {name}")
+def _text(doc: dict[str, Any], key: str, shortest: int = 0) -> bool:
+    """Whether ``doc[key]`` is a short printable string that encodes as UTF-8 (no NUL, no
+    control characters, no lone surrogates)."""
+    value = doc.get(key)
+    if not isinstance(value, str) or not shortest <= len(value) <= MAX_TEXT_CHARS:
+        return False
+    if not value.isprintable():
+        return False
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def parse_reply(payload: bytes) -> dict[str, Any]:
-    """Decode a reply and check its types; raises :class:`ReplyError`. The box is checked later,
-    against the size of the image it refers to (:func:`reply_box`)."""
+    """Decode a reply and check its types; raises :class:`ReplyError`, and nothing else, for
+    any payload. The box is checked later, against the size of the image it refers to
+    (:func:`reply_box`)."""
     try:
-        doc = json.loads(payload.decode("utf-8"), parse_constant=_reject_constant)
-    except UnicodeDecodeError as exc:
-        raise ReplyError(f"{REJECT_JSON}: not UTF-8 ({exc.reason})") from exc
-    except json.JSONDecodeError as exc:
+        doc = loads(payload, max_bytes=MAX_REPLY_BYTES, max_depth=MAX_REPLY_DEPTH)
+    except JSONLimitError as exc:
         raise ReplyError(f"{REJECT_JSON}: {exc}") from exc
     if not isinstance(doc, dict):
         raise ReplyError(f"{REJECT_JSON}: top level is {type(doc).__name__}, not an object")
     version = doc.get("version")
     if type(version) is not int or version != PROTOCOL_VERSION:
         raise ReplyError(f"{REJECT_FIELD}: version must be {PROTOCOL_VERSION}, got {version!r}")
-    if not isinstance(doc.get("request_id"), str):
-        raise ReplyError(f"{REJECT_FIELD}: request_id must be a string")
+    if not _text(doc, "request_id", shortest=1):
+        raise ReplyError(f"{REJECT_FIELD}: request_id must be a string of 1-{MAX_TEXT_CHARS}")
     if not isinstance(doc.get("visible"), bool):
         raise ReplyError(f"{REJECT_FIELD}: visible must be true or false")
-    operator = doc.get("operator")
-    if operator is not None and not isinstance(operator, str):
-        raise ReplyError(f"{REJECT_FIELD}: operator must be a string")
+    if doc.get("operator") is not None and not _text(doc, "operator"):
+        raise ReplyError(f"{REJECT_FIELD}: operator must be printable text of {MAX_TEXT_CHARS}")
     box = doc.get("box")
     if doc["visible"]:
         if box is None:
@@ -74,6 +93,15 @@ def parse_reply(payload: bytes) -> dict[str, Any]:
             raise ReplyError(f"{REJECT_BOX}: non-finite coordinate in {box!r}")
     elif box is not None:
         raise ReplyError(f"{REJECT_BOX}: visible is false but a box was given")
+    return doc
+
+
+def parse_message(payload: bytes) -> dict[str, Any]:
+    """Decode a request, status or reply as the console reads it off the broker: a protocol
+    version 1 object within :data:`MAX_MESSAGE_BYTES`; raises ValueError naming the fault."""
+    doc = loads(payload, max_bytes=MAX_MESSAGE_BYTES, max_depth=MAX_MESSAGE_DEPTH)
+    if not isinstance(doc, dict) or doc.get("version") != PROTOCOL_VERSION:
+        raise ValueError(f"not a protocol version {PROTOCOL_VERSION} object")
     return doc
 
 

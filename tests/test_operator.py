@@ -157,7 +157,7 @@ EXPECTED = {
     "wrong_version": (op.REJECT_FIELD, "version"),
     "wrong_types": (op.REJECT_FIELD, "visible"),
     "nan": (op.REJECT_JSON, "NaN"),
-    "infinite": (op.REJECT_BOX, "non-finite"),
+    "infinite": (op.REJECT_JSON, "out of range"),
     "outside": (op.REJECT_BOX, "outside"),
     "negative_size": (op.REJECT_BOX, "non-positive size"),
     "missing_box": (op.REJECT_BOX, "no box"),

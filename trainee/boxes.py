@@ -30,8 +30,8 @@ def validate_box(
     """
     try:
         values = [float(v) for v in box]
-    except (TypeError, ValueError) as exc:
-        raise BoxError(f"box must be four numbers, got {box!r}") from exc
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise BoxError(f"box must be four numbers, got {str(box)[:80]}") from exc
     if len(values) != 4:
         raise BoxError(f"box must have four coordinates (x0, y0, x1, y1), got {len(values)}")
     if not all(math.isfinite(v) for v in values):
