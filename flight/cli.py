@@ -8,6 +8,8 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
+import signal
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -82,6 +84,12 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--detector", default="fast", help="fast|naive|ssd300")
     p.add_argument("--eval-space", type=Path, default=None, help="exploration space for AP")
+    p.add_argument(
+        "--frame-timeout",
+        type=float,
+        default=None,
+        help="seconds a camera may stall before the orbit ends with exit status 5 (default 5)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output directory")
 
 
@@ -116,6 +124,8 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
         idle=None if args.stop_when_idle is None else IdleConfig(moves=args.stop_when_idle),
         **orbit_and_fence(args),
     )
+    if args.frame_timeout is not None:
+        values["frame_timeout_s"] = args.frame_timeout
     values.update(overrides)
     return MissionConfig(**values)
 
@@ -177,14 +187,12 @@ def serving_console(args: argparse.Namespace, host: str, port: int) -> Iterator[
 
 
 def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from flight.camera import CameraTimeout, StreamError
     from flight.geofence import GeofenceError
+    from flight.operator import OperatorError
     from flight.vehicle_link import LinkError
 
-    if args.steps < 1:
-        parser.error("--steps must be >= 1")
-    if args.policy == "oracle":
-        parser.error("--policy oracle needs the simulator's future views: not available in flight")
-    check_vehicle_arguments(args, parser)
+    check_fly_arguments(args, parser)
     if not args.sitl:
         missing = [n for n in ("connect", "subject", "camera") if getattr(args, n) is None]
         if missing:
@@ -194,17 +202,12 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.console is not None and not 0 <= args.console <= 65535:
         parser.error(f"--console must be a port number, got {args.console}")
     try:
-        if args.stop_when_idle is not None:
-            IdleConfig(moves=args.stop_when_idle)
-    except ValueError as exc:
-        parser.error(f"--stop-when-idle: {exc}")
-    try:
         if args.sitl:
             summary = fly_sitl(args)
         else:
             args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
             config = mission_config(args)
-            with serving_console(args, *args.mqtt):
+            with serving_console(args, *(args.mqtt or ("", 0))):
                 summary = fly(config)
     except GeofenceError as exc:
         log.error("%s", exc)
@@ -213,12 +216,81 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except LinkError as exc:
         log.error("vehicle link failed: %s", exc)
         return 4
-    except KeyboardInterrupt:
-        log.warning("interrupted: the vehicle was brought to a safe state (see summary.json)")
-        return 130
+    except (CameraTimeout, StreamError) as exc:
+        log.error("camera failed: %s (vehicle %s)", exc, _safe_state(args))
+        return 5
+    except OperatorError as exc:
+        log.error("operator channel failed: %s (vehicle %s)", exc, _safe_state(args))
+        return 6
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", signal.SIGINT)
+        log.warning("interrupted (%s): vehicle %s", signal.Signals(signum).name, _safe_state(args))
+        return 128 + int(signum)
     keep = {k: summary[k] for k in ("steps", "interactions", "training_rounds", "safe_state")}
     print(json.dumps({"out": str(args.out), **keep, "faults": summary["faults"]}))
     return 0
+
+
+CONNECTION_SCHEMES = ("udp://", "udpin://", "udpout://", "tcp://", "tcpin://", "tcpout://")
+"""MAVSDK connection URLs this runner accepts (``serial://`` as well)."""
+
+
+def check_fly_arguments(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    """Everything ``fly`` can check before it connects, arms or starts anything, each refusal
+    one line naming the option: the numbers, the policy and its checkpoint (loaded here), the
+    detector, the evaluation space and the output directory."""
+    from agent.policies import make_policy
+    from flight.mission import MissionConfig
+    from orbit.coco import RecordingError, read_space
+    from trainee.factory import DETECTORS
+
+    check_vehicle_arguments(args, parser)
+    if args.policy == "oracle":
+        parser.error("--policy oracle needs the simulator's future views: not available in flight")
+    try:
+        MissionConfig(
+            connect="", camera="", subject=(0.0, 0.0, 0.0), out=args.out, steps=args.steps,
+            frame_timeout_s=5.0 if args.frame_timeout is None else args.frame_timeout,
+        )  # fmt: skip
+    except ValueError as exc:
+        field = str(exc).split(" ", 1)[0]
+        parser.error(f"--{field.removesuffix('_s').replace('_', '-')}: {exc}")
+    timeout = args.operator_timeout
+    if timeout is not None and not (math.isfinite(timeout) and timeout > 0):
+        parser.error(f"--operator-timeout must be > 0 seconds, got {timeout}")
+    if args.stop_when_idle is not None:
+        try:
+            IdleConfig(moves=args.stop_when_idle)
+        except ValueError as exc:
+            parser.error(f"--stop-when-idle: {exc}")
+    if args.detector not in DETECTORS:
+        parser.error(f"--detector: unknown {args.detector!r}; choose from {DETECTORS}")
+    if args.connect is not None and not args.connect.startswith((*CONNECTION_SCHEMES, "serial://")):
+        parser.error(
+            f"--connect {args.connect!r}: expected a MAVSDK URL such as udpin://0.0.0.0:14540"
+        )
+    if args.mqtt is not None and not 0 < args.mqtt[1] <= 65535:
+        parser.error(f"--mqtt: port must be in [1, 65535], got {args.mqtt[1]}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
+    if args.eval_space is not None:
+        try:
+            read_space(args.eval_space)
+        except RecordingError as exc:
+            parser.error(f"--eval-space: {exc}")
+    try:
+        make_policy(args.policy, checkpoint=args.checkpoint)  # loads (and checks) the weights
+    except ValueError as exc:  # CheckpointError is one
+        parser.error(f"--policy {args.policy}: {exc}")
+
+
+def _safe_state(args: argparse.Namespace) -> str:
+    """The vehicle's last known state, as the mission's summary.json tells it."""
+    try:
+        summary = json.loads((args.out / "summary.json").read_text())
+        return f"{summary['safe_state']} (see {args.out}/summary.json)"
+    except (OSError, ValueError, KeyError):
+        return f"state unknown ({args.out}/summary.json unreadable)"
 
 
 __all__ = ["add_fly_arguments", "fly", "fly_sitl", "mission_config", "run_fly"]

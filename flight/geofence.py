@@ -34,6 +34,20 @@ class Geofence:
     min_altitude_m: float = 5.0
     """Smallest height above home of any orbit point (clear of people and obstacles)."""
 
+    def __post_init__(self) -> None:
+        # Comparisons with NaN are all false: a NaN limit would pass every check, so the
+        # limits themselves are checked first (fail closed).
+        values = (self.max_radius_m, self.max_altitude_m, self.min_altitude_m)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"max_radius_m and the altitudes must be finite, got {values}")
+        if not self.max_radius_m > 0:
+            raise ValueError(f"max_radius_m must be > 0, got {self.max_radius_m}")
+        if not 0 <= self.min_altitude_m < self.max_altitude_m:
+            raise ValueError(
+                f"max_altitude_m must be > min_altitude_m >= 0, got {self.max_altitude_m} "
+                f"and {self.min_altitude_m}"
+            )
+
 
 @dataclass(frozen=True)
 class Waypoint:

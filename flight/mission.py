@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import signal
 import time
 import uuid
 from dataclasses import asdict, dataclass, field
@@ -29,11 +30,11 @@ from agent.observation import Observation, draw_state, observation
 from agent.steps import ACTION_NAMES, STAY, StepPlan, StepRules
 from flight import recording
 from flight.annotations import AnnotationLog
-from flight.camera import CameraSource, Frame, camera_source
+from flight.camera import CameraSource, CameraTimeout, Frame, StreamError, camera_source
 from flight.geofence import Geofence, GeoOrbit, check_geofence
 from flight.operator import OperatorChannel, OperatorConfig, OperatorError, OperatorTimeout
-from flight.runtime import Timings, ctrl_c
-from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
+from flight.runtime import Timings, interrupts
+from flight.vehicle_link import LinkConfig, LinkLost, Pose, VehicleLink, heading_error_deg
 from orbit.coco import read_space
 from orbit.durable import write_json_atomic
 from orbit.geometry import OrbitConfig
@@ -75,7 +76,27 @@ class MissionConfig:
     and asks again afterwards). ``IdleConfig(moves=0)`` flies every step."""
     link: LinkConfig = field(default_factory=LinkConfig)
     frame_timeout_s: float = 5.0
+    """Seconds the camera may stall (no new frame) before the orbit ends: the grace period."""
     mission_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if not (math.isfinite(self.frame_timeout_s) and self.frame_timeout_s > 0):
+            raise ValueError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
+
+
+ABANDONED = "left to the vehicle's failsafe: the runner was forced to exit during the return"
+"""``safe_state`` after a third signal: the autopilot's own link-loss failsafe brings it home."""
+
+
+class MissionInterrupted(KeyboardInterrupt):
+    """The mission ended on a signal (SIGINT, SIGTERM or SIGHUP) after making the vehicle safe,
+    or, after a third signal, leaving it to its own failsafe; ``signum`` names the first."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
 def _leaf(group: BaseExceptionGroup) -> BaseException:
@@ -123,6 +144,10 @@ class Mission:
         self.ap_history: list[float] = []
         self.safe_state = "not flown"
         self.interrupted = False
+        self.signals: list[str] = []
+        """The signals received, in order (the first ends the orbit; see :meth:`run`)."""
+        self.abandoned = False
+        """A third signal came during the return: the runner exits without waiting for it."""
         self.completed_steps = 0
         self.idle_at: int | None = None
         """The step after which the policy was idle and the orbit ended; None: it never was."""
@@ -299,14 +324,17 @@ class Mission:
         cfg = self.config
         home = await link.wait_healthy()
         check_geofence(self.geo, home, cfg.fence)
-        await link.arm_and_takeoff()
-        await link.set_gimbal_pitch(cfg.orbit.gimbal_pitch_deg)
-        with self.timings.phase("transit"):  # to the first orbit point, not an agent step
-            pose = await link.goto_and_wait(self.geo.waypoint(self.rules.view))
-        self._arrived(-1, self.rules.view, pose)
-        await self._evaluate()
         async with camera_source(cfg.camera) as cam:
+            first = await cam.frame(timeout=cfg.frame_timeout_s)  # pre-flight: it streams
+            log.info("camera %s streams %dx%d", cfg.camera, *first.image.shape[1::-1])
+            await link.arm_and_takeoff()
+            await link.set_gimbal_pitch(cfg.orbit.gimbal_pitch_deg)
+            with self.timings.phase("transit"):  # to the first orbit point, not an agent step
+                pose = await link.goto_and_wait(self.geo.waypoint(self.rules.view))
+            self._arrived(-1, self.rules.view, pose)
+            await self._evaluate()
             frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
+            log.info("orbit begins at view %d: %d steps", self.rules.view, cfg.steps)
             idle = IdleWatch(self.idle_config)
             for step in range(cfg.steps):
                 if self.interrupted:  # the cancellation was swallowed on its way: end here
@@ -335,26 +363,69 @@ class Mission:
             except BaseException as exc:
                 # a move's TaskGroup wraps the real fault (e.g. LinkLost): record that one
                 cause = _leaf(exc) if isinstance(exc, BaseExceptionGroup) else exc
+                if isinstance(cause, CameraTimeout | StreamError):
+                    # A vehicle that died takes its camera with it: the link is the fault.
+                    try:
+                        link.fresh_pose()
+                    except LinkLost as lost:
+                        self.faults.append(f"{type(lost).__name__}: {lost} (camera: {cause})")
+                        raise lost from exc
                 self.faults.append(f"{type(cause).__name__}: {cause}")
                 raise
             finally:
-                if self.safe_state != "returned and landed":
-                    self.safe_state = await asyncio.shield(link.make_safe())
-                self.final = {"armed": link.armed, "landed": getattr(link.landed, "name", None)}
-                watcher.cancel()
+                try:
+                    if self.safe_state != "returned and landed":
+                        self.safe_state = "returning"
+                        self.safe_state = await self._make_safe(link)
+                finally:
+                    landed = getattr(link.landed, "name", None)
+                    self.final = {"armed": link.armed, "landed": landed}
+                    watcher.cancel()
+
+    async def _make_safe(self, link: VehicleLink) -> str:
+        """The vehicle home and landed; only a third signal (``abandoned``) cuts it short."""
+        making_safe = asyncio.ensure_future(link.make_safe())
+        try:
+            return await asyncio.shield(making_safe)
+        except asyncio.CancelledError:
+            if not self.abandoned:
+                raise
+            making_safe.cancel()
+            return ABANDONED
 
     async def run(self) -> dict[str, Any]:
-        """Fly the mission; Ctrl-C (SIGINT) ends it safely and raises KeyboardInterrupt."""
+        """Fly the mission. A signal (Ctrl-C, SIGTERM, SIGHUP) ends the orbit: the vehicle is
+        brought home and :class:`MissionInterrupted` raised. A second one during the return is
+        refused with a message; a third ends the runner at once, leaving the vehicle to its
+        own failsafe, and the summary says so."""
+        task = asyncio.current_task()
+        assert task is not None
 
-        def interrupt() -> None:
-            self.interrupted = True
+        def on_signal(signum: int) -> None:
+            name = signal.Signals(signum).name
+            self.signals.append(name)
+            if len(self.signals) == 1:
+                log.warning("%s: ending the orbit and bringing the vehicle home", name)
+                self.interrupted = True
+                task.cancel()
+            elif len(self.signals) == 2:
+                log.warning(
+                    "%s: the vehicle is on its way home; once more leaves it to its own "
+                    "failsafe (return and land by the autopilot)",
+                    name,
+                )
+            else:
+                log.error("%s: leaving the vehicle to its own failsafe", name)
+                self.abandoned = True
+                task.cancel()
 
-        with ctrl_c(interrupt):
+        with interrupts(on_signal):
             try:
                 return await self._run()
             except asyncio.CancelledError:
                 if self.interrupted:
-                    raise KeyboardInterrupt from None
+                    first = signal.Signals[self.signals[0]]
+                    raise MissionInterrupted(first) from None
                 raise
 
     async def _run(self) -> dict[str, Any]:
@@ -401,6 +472,7 @@ class Mission:
             "timings": self.timings.summary(),
             "faults": self.faults,
             "safe_state": self.safe_state,
+            "signals": self.signals,
             "final": self.final,
             "fence": asdict(self.config.fence),
         }

@@ -1,4 +1,4 @@
-"""Small pieces of the mission runner's plumbing: phase timings and Ctrl-C handling."""
+"""Small pieces of the mission runner's plumbing: phase timings and interrupt handling."""
 
 from __future__ import annotations
 
@@ -40,27 +40,26 @@ class Timings:
         }
 
 
+INTERRUPTS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Ctrl-C, a service or container stop, and a dropped terminal or SSH session: each must end a
+flight the same safe way, never kill the runner with the vehicle in the air."""
+
+
 @contextlib.contextmanager
-def ctrl_c(on_interrupt: Callable[[], None]) -> Iterator[None]:
-    """Within it, SIGINT calls ``on_interrupt`` and cancels the current task at once.
-
-    The callback lets a runner also stop at its next step should a library swallow the
-    cancellation (Python 3.11's ``wait_for`` can). Outside the main thread signals cannot be
-    caught here; the caller's own handling applies.
-    """
-    loop, task = asyncio.get_running_loop(), asyncio.current_task()
-    assert task is not None
-
-    def interrupt() -> None:
-        on_interrupt()
-        task.cancel()
-
+def interrupts(on_signal: Callable[[int], None]) -> Iterator[None]:
+    """Within it, each of :data:`INTERRUPTS` calls ``on_signal(signum)`` in the event loop
+    instead of ending the process; the callback decides what to stop. Outside the main thread
+    signals cannot be caught here; the caller's own handling applies."""
+    loop = asyncio.get_running_loop()
+    installed = []
     try:
-        loop.add_signal_handler(signal.SIGINT, interrupt)
-    except (ValueError, RuntimeError):  # not the main thread
-        yield
-        return
-    try:
+        for signum in INTERRUPTS:
+            try:
+                loop.add_signal_handler(signum, on_signal, signum)
+            except (ValueError, RuntimeError):  # not the main thread
+                break
+            installed.append(signum)
         yield
     finally:
-        loop.remove_signal_handler(signal.SIGINT)
+        for signum in installed:
+            loop.remove_signal_handler(signum)

@@ -27,7 +27,7 @@ from agent.steps import LEFT, RIGHT
 from curiosity_cli import build_parser, main
 from flight.broker import MosquittoBroker
 from flight.cli import fly_sitl, sitl_mission_config
-from flight.mission import Mission
+from flight.mission import ABANDONED, Mission
 from flight.vehicle_link import LinkConfig, LinkError, LinkLost, VehicleLink
 from orbit.geometry import OrbitConfig
 from tests.support.aio import run
@@ -181,7 +181,7 @@ def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path, start_sitl: Any) ->
         finally:
             kill.cancel()
 
-    with pytest.raises((LinkError, TimeoutError)):
+    with pytest.raises(LinkError):  # the link's loss, not the camera timeout it causes
         asyncio.run(fly_and_kill())
     summary = json.loads((out / "summary.json").read_text())
     assert 3 <= summary["steps"] < 30
@@ -286,35 +286,90 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
     assert len(list((out / "annotations" / "images").iterdir())) == len(answers)
 
 
+class Runner:
+    """``curiosity fly --sitl`` in a child process, with its log lines watched for patterns."""
+
+    def __init__(self, out: Path, clock_rate: float = 8.0) -> None:
+        flags = ["--clock-rate", str(clock_rate), "--steps", "30", "--policy", "orbit"]
+        flags += ["--out", str(out)]
+        cmd = curiosity_command("fly", "--sitl", *flags)
+        self.proc = subprocess.Popen(
+            cmd, stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env()
+        )
+        self.lines: list[str] = []
+        self.changed = threading.Condition()
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            with self.changed:
+                self.lines.append(line)
+                self.changed.notify_all()
+
+    def wait_for(self, *words: str, timeout_s: float = 120.0) -> None:
+        """Until a log line holds all ``words`` (a bound, not a timing)."""
+        with self.changed:
+            found = self.changed.wait_for(
+                lambda: any(all(w in line for w in words) for line in self.lines), timeout_s
+            )
+        assert found, f"no log line with {words}; last lines: {self.lines[-5:]}"
+
+
 @pytest.mark.slow
-def test_ctrl_c_returns_and_lands(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("signals", "status", "safe_state"),
+    [
+        (["SIGINT"], 130, "returned and landed"),
+        (["SIGTERM"], 143, "returned and landed"),
+        (["SIGHUP", "SIGINT"], 129, "returned and landed"),  # the second is refused
+        (["SIGINT", "SIGTERM", "SIGINT"], 130, ABANDONED),  # the third forces the exit
+    ],
+)
+def test_every_interrupt_ends_the_flight_safely_and_truthfully(
+    tmp_path: Path, signals: list[str], status: int, safe_state: str
+) -> None:
     out = tmp_path / "interrupted"
-    flags = ["--clock-rate", "8", "--steps", "30", "--policy", "orbit", "--out", str(out)]
-    cmd = curiosity_command("fly", "--sitl", *flags)
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env())
-    flying = threading.Event()
-
-    def drain() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            if "camera" in line and "connected" in line:
-                flying.set()
-
-    threading.Thread(target=drain, daemon=True).start()
+    # Real time when the third signal must find the vehicle still on its way home.
+    runner = Runner(out, clock_rate=1.0 if len(signals) > 2 else 8.0)
     try:
-        assert flying.wait(120.0), "the runner never reached the orbit"  # a bound, not a timing
+        runner.wait_for("orbit begins")
         time.sleep(1.5)
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=45.0) == 130
+        runner.proc.send_signal(signal.Signals[signals[0]])
+        if len(signals) > 1:
+            runner.wait_for("bringing the vehicle home")
+            runner.proc.send_signal(signal.Signals[signals[1]])
+        if len(signals) > 2:
+            runner.wait_for("once more leaves it")
+            runner.proc.send_signal(signal.Signals[signals[2]])
+        assert runner.proc.wait(timeout=60.0) == status
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        if runner.proc.poll() is None:
+            runner.proc.kill()
     summary = json.loads((out / "summary.json").read_text())
     assert 1 <= summary["steps"] < 30
-    assert summary["safe_state"] == "returned and landed"
-    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
-    steps = _steps_per_entity(out / "flight.rrd")
+    assert summary["signals"] == signals
+    assert summary["safe_state"] == safe_state
+    if safe_state == "returned and landed":
+        assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    else:
+        assert summary["final"]["armed"] is True  # in the air, on its own failsafe
+    assert not any("Traceback" in line for line in runner.lines)
+    steps = _steps_per_entity(out / "flight.rrd")  # the recording is closed and readable
     assert steps["/camera/image"] == list(range(summary["steps"]))
+    assert _processes_naming(out / "space") == []  # the simulator did not outlive the runner
+
+
+def _processes_naming(path: Path) -> list[int]:
+    """Pids of the processes whose command line names ``path``."""
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if str(path) in cmdline.read_bytes().decode(errors="replace"):
+                found.append(int(cmdline.parent.name))
+        except OSError:
+            continue
+    return found
 
 
 @pytest.mark.slow
@@ -385,3 +440,24 @@ def test_a_stop_when_idle_count_of_one_is_refused(
         main(["fly", "--sitl", "--stop-when-idle", "1", "--out", str(tmp_path)])
     assert "--stop-when-idle: moves must be 0 (never idle) or at least 2" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # refused before anything started
+
+
+@pytest.mark.slow
+def test_a_dead_camera_or_broker_is_found_before_arming(tmp_path: Path, start_sitl: Any) -> None:
+    """Pre-flight: the camera must stream and the broker answer before the vehicle arms;
+    each failure has its own exit status (5 camera, 6 operator channel) and no traceback."""
+    from flight.broker import free_port
+
+    sitl = start_sitl(seed=3, clock_rate=8.0)
+    info = sitl.info
+    base = ["fly", "--connect", info["mavlink"], "--subject", ",".join(map(str, info["subject"]))]
+    dead_camera = f"http://127.0.0.1:{free_port()}/stream.mjpg"
+    for out, flags, status in (
+        (tmp_path / "camera", ["--camera", dead_camera, "--frame-timeout", "1.5"], 5),
+        (tmp_path / "broker", ["--camera", info["camera"], "--mqtt", f":{free_port()}"], 6),
+    ):
+        assert main([*base, *flags, "--out", str(out)]) == status
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["steps"] == 0 and summary["visited"] == []
+        assert summary["safe_state"] in ("not flown", "on ground")
+        assert summary["final"] in (None, {"armed": False, "landed": "ON_GROUND"})

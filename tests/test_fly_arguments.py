@@ -1,0 +1,79 @@
+"""``curiosity fly`` refuses every bad command line before it connects, arms or starts
+anything: exit status 2 and one line naming the option, never a traceback."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import pytest
+
+from curiosity_cli import main
+
+
+class Payload:
+    """A pickle that would run a command when loaded: ``weights_only`` must refuse it."""
+
+    def __reduce__(self) -> tuple:
+        return (print, ("pwned",))
+
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("bad")
+    malicious = root / "malicious.pt"
+    malicious.write_bytes(pickle.dumps({"network": Payload()}))
+    a_file = root / "a_file"
+    a_file.write_text("not a directory")
+    return {"malicious": malicious, "a_file": a_file, "root": root}
+
+
+CASES = [
+    (["--policy", "bogus"], "--policy bogus: unknown strategy"),
+    (["--policy", "oracle"], "--policy oracle"),
+    (["--standoff", "0"], "--standoff"),
+    (["--standoff", "-60"], "--standoff"),
+    (["--elevation", "95"], "--elevation"),
+    (["--elevation", "-10"], "--elevation"),
+    (["--operator-timeout", "0"], "--operator-timeout"),
+    (["--detector", "bogus"], "--detector"),
+    (["--policy", "agent", "--checkpoint", "/nonexistent.pt"], "not found"),
+    (["--policy", "agent", "--checkpoint", "{malicious}"], "--policy agent"),
+    (["--eval-space", "/nonexistent"], "--eval-space"),
+    (["--clock-rate", "0"], "--clock-rate"),
+    (["--max-radius", "nan"], "--max-radius"),
+    (["--max-radius", "-1"], "--max-radius"),
+    (["--max-altitude", "inf"], "--max-altitude"),
+    (["--steps", "0"], "--steps"),
+    (["--frame-timeout", "0"], "--frame-timeout"),
+    (["--mqtt", ":99999"], "--mqtt"),
+    (["--stop-when-idle", "1"], "--stop-when-idle"),
+]
+
+
+@pytest.mark.parametrize(("flags", "named"), CASES)
+def test_bad_fly_arguments_are_refused_in_one_line(
+    flags: list[str], named: str, bad_files: dict[str, Path], capsys: pytest.CaptureFixture
+) -> None:
+    flags = [f.format(**bad_files) for f in flags]
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fly", "--sitl", *flags, "--out", str(bad_files["root"] / "out")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert named in err and "Traceback" not in err
+    assert not (bad_files["root"] / "out").exists()  # nothing was started or written
+
+
+def test_a_bad_connection_url_and_a_file_as_out_are_refused(
+    bad_files: dict[str, Path], capsys: pytest.CaptureFixture
+) -> None:
+    plain = ["--subject", "37.4,-122,10", "--camera", "http://127.0.0.1:9/x"]
+    for flags, named in (
+        (["--connect", "bogus://x", *plain, "--out", str(bad_files["root"] / "o")], "--connect"),
+        (["--sitl", "--out", str(bad_files["a_file"])], "--out"),
+        (["--connect", "udpin://0.0.0.0:14999", "--out", "x"], "--subject and --camera"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["fly", *flags])
+        assert exit_info.value.code == 2
+        assert named in capsys.readouterr().err
