@@ -9,6 +9,8 @@ import contextlib
 import json
 import logging
 import math
+import os
+import secrets
 import signal
 import uuid
 from collections.abc import Iterator
@@ -96,6 +98,7 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
 def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
     from flight.mission import MissionConfig
     from flight.operator import OperatorConfig
+    from orbit.protocol import SECRET_ENV
 
     mission_id = args.mission_id or uuid.uuid4().hex[:12]
     operator = None
@@ -108,6 +111,7 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
             username=args.mqtt_user,
             password=args.mqtt_password,
             tls_ca_file=args.mqtt_ca,
+            secret=getattr(args, "operator_secret", None) or os.environ.get(SECRET_ENV),
         )
     values = dict(
         connect=args.connect,
@@ -148,6 +152,7 @@ def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[s
     from flight.sitl_process import running_sitl
 
     args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
+    args.operator_secret = secrets.token_hex(16)  # this mission's: the console and sim share it
     with start_broker(broker_kind or args.broker) as broker:  # type: ignore[attr-defined]
         sitl_cfg = sitl_process_config(
             args,
@@ -157,6 +162,7 @@ def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[s
             log_path=args.out / "sitl.log",
             operator_silent=args.sitl_operator_silent or args.console is not None,
             operator_hostile=tuple(v for v in args.sitl_operator_hostile.split(",") if v),
+            operator_secret=args.operator_secret,
         )
         with running_sitl(sitl_cfg) as sitl, serving_console(args, broker.host, broker.port):
             info = sitl.info
@@ -179,8 +185,10 @@ def serving_console(args: argparse.Namespace, host: str, port: int) -> Iterator[
         return
     from flight.console import ConsoleConfig, console_thread
     from flight.operator import OperatorConfig
+    from orbit.protocol import SECRET_ENV
 
-    operator = OperatorConfig(host=host, port=port, mission_id=args.mission_id)
+    secret = getattr(args, "operator_secret", None) or os.environ.get(SECRET_ENV)
+    operator = OperatorConfig(host=host, port=port, mission_id=args.mission_id, secret=secret)
     with console_thread(ConsoleConfig(operator=operator, port=args.console)) as console:
         log.info("operator console: open %s", console.url)
         yield

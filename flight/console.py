@@ -42,6 +42,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from flight.operator import OperatorConfig
+from orbit.mqtt_session import Session
 from orbit.protocol import (
     PROTOCOL_VERSION,
     REJECT_UNKNOWN,
@@ -49,6 +50,7 @@ from orbit.protocol import (
     parse_message,
     parse_reply,
     reply_box,
+    signed,
 )
 
 log = logging.getLogger(__name__)
@@ -231,6 +233,7 @@ class Console:
                 "box": None if box is None else [round(float(v), 2) for v in box],
                 "operator": doc.get("operator") or self.config.operator_name,
             }
+            reply = signed(reply, self.config.operator.secret)
             client = self._client
             if client is None:
                 raise ReplyError("not sent: no broker connection (the answer is kept; try again)")
@@ -260,35 +263,35 @@ class Console:
     # --- MQTT ---
 
     async def _mqtt(self) -> None:
+        """Stay subscribed to the mission's topics, across broker outages (the page shows
+        whether the broker is there)."""
         op = self.config.operator
-        while True:
-            client = op.client()
-            try:
-                async with client:
-                    for topic, qos in (
-                        (op.request_topic, op.qos),
-                        (op.reply_topic, op.qos),
-                        (op.status_topic, 0),
-                    ):
-                        await client.subscribe(topic, qos=qos, timeout=op.connect_timeout_s)
-                    self._client = client
-                    self._ready.set()
-                    self._broadcast(self._hello())
-                    log.info("console subscribed to %s on %s:%d", op.topic_prefix, op.host, op.port)
-                    async for message in client.messages:
-                        payload = message.payload
-                        if not isinstance(payload, bytes | bytearray):
-                            payload = str(payload).encode()
-                        self._on_mqtt(str(message.topic), bytes(payload))
-            except aiomqtt.MqttError as exc:
-                log.warning(
-                    "console: broker %s:%d unavailable (%s); retrying", op.host, op.port, exc
-                )
-            finally:
-                if self._client is client:
-                    self._client = None
-                    self._broadcast(self._hello())
-            await asyncio.sleep(self.config.reconnect_s)
+
+        async def connected(client: aiomqtt.Client) -> None:
+            self._client = client
+            self._ready.set()
+            self._broadcast(self._hello())
+            log.info("console subscribed to %s on %s:%d", op.topic_prefix, op.host, op.port)
+
+        def disconnected() -> None:
+            self._client = None
+            self._broadcast(self._hello())
+
+        session = Session(
+            "console",
+            op.client,
+            [(op.request_topic, op.qos), (op.reply_topic, op.qos), (op.status_topic, 0)],
+            self._on_mqtt,
+            on_connect=connected,
+            on_disconnect=disconnected,
+            timeout_s=op.connect_timeout_s,
+            first_delay_s=self.config.reconnect_s,
+            max_delay_s=self.config.reconnect_s,
+        )
+        try:
+            await session.run()
+        finally:
+            await session.close()
 
     def _on_mqtt(self, topic: str, payload: bytes) -> None:
         """One broker message; whatever it holds, it is handled or ignored, never raised."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -51,6 +52,7 @@ def add_annotate_arguments(p: argparse.ArgumentParser) -> None:
 
 def _operator(args: argparse.Namespace) -> OperatorConfig:
     from flight.operator import OperatorConfig
+    from orbit.protocol import SECRET_ENV
 
     return OperatorConfig(
         host=args.mqtt[0],
@@ -59,6 +61,7 @@ def _operator(args: argparse.Namespace) -> OperatorConfig:
         username=args.mqtt_user,
         password=args.mqtt_password,
         tls_ca_file=args.mqtt_ca,
+        secret=os.environ.get(SECRET_ENV),
     )
 
 

@@ -7,7 +7,9 @@ distrusted: a reply is returned only if it parses, names a request that is still
 carries a box that :func:`trainee.boxes.validate_box` accepts for that request's image size.
 Anything else is logged, kept in :attr:`OperatorChannel.rejected`, and never reaches the trainee,
 because one bad label would poison the online detector. A silent operator costs at most
-``timeout_s``: the flight goes on without the label (:class:`OperatorTimeout`).
+``timeout_s``: the flight goes on without the label (:class:`OperatorTimeout`). A broker outage
+costs no more: the channel reconnects with backoff, subscribes again and re-publishes the
+requests still waiting (:class:`orbit.mqtt_session.Session`).
 
 The correlation id travels in the payload, not in MQTT 5 properties, so the channel also works
 with MQTT 3.1.1 brokers such as amqtt.
@@ -20,7 +22,6 @@ import base64
 import contextlib
 import json
 import logging
-import socket
 import time
 import uuid
 from collections import OrderedDict
@@ -32,15 +33,19 @@ import aiomqtt
 import numpy as np
 
 from orbit.jpeg import encode_jpeg
+from orbit.mqtt_session import NODELAY, Session
 from orbit.protocol import (  # noqa: F401 - the protocol's names stay importable from here
     PROTOCOL_VERSION,
+    REJECT_AUTH,
     REJECT_BOX,
     REJECT_DUPLICATE,
     REJECT_FIELD,
     REJECT_JSON,
     REJECT_LATE,
     REJECT_UNKNOWN,
+    SECRET_ENV,
     ReplyError,
+    check_signature,
     parse_reply,
     reply_box,
     status_message,
@@ -49,7 +54,6 @@ from trainee.detector import Detections
 
 log = logging.getLogger(__name__)
 
-NODELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 """Nagle's algorithm adds ~40 ms each way to small MQTT packets on loopback; turn it off."""
 EXCERPT_CHARS = 160
 REJECTED_SAMPLES = 100
@@ -95,6 +99,10 @@ class OperatorConfig:
     client_id: str | None = None
     jpeg_quality: int = 90
     keepalive_s: int = 30
+    secret: str | None = field(default=None, repr=False)
+    """The mission's shared secret: replies must be signed with it (``orbit.protocol.
+    reply_mac``), so a client on the broker without it cannot train the drone. None accepts
+    unsigned replies (say so at start)."""
 
     def __post_init__(self) -> None:
         if self.qos not in (0, 1, 2):
@@ -167,6 +175,7 @@ class OperatorAnswer:
 class _Pending:
     future: asyncio.Future[OperatorAnswer]
     request: dict[str, Any]  # step, azimuth_deg, frame_id, width, height: copied to the answer
+    message: str  # the request as published: published again after a reconnect
     started: float = field(default_factory=time.monotonic)
 
 
@@ -189,42 +198,59 @@ class OperatorChannel:
         self.rejected: list[tuple[str, str]] = []
         self.rejected_count = 0
         self.accepted = 0
-        self._client: aiomqtt.Client | None = None
+        self._session = Session(
+            "operator channel",
+            config.client,
+            [(config.reply_topic, config.qos)],
+            lambda _topic, payload: self.handle_reply(payload),
+            on_connect=self._republish,
+            timeout_s=config.connect_timeout_s,
+        )
         self._reader: asyncio.Task[None] | None = None
         self._pending: dict[str, _Pending] = {}
         self._finished: OrderedDict[str, str] = OrderedDict()  # id -> "late" | "answered"
-        self._failure: BaseException | None = None
+        self._closed = False
 
     async def __aenter__(self) -> Self:
-        client = self.config.client()
+        """Connect (a broker that cannot be reached now is an :class:`OperatorError`: the
+        pre-flight check); later outages are ridden through, see :class:`Session`."""
         try:
-            await client.__aenter__()
-            await client.subscribe(
-                self.config.reply_topic, qos=self.config.qos, timeout=self.config.connect_timeout_s
-            )
+            client = await self._session.connect()
         except aiomqtt.MqttError as exc:
-            with contextlib.suppress(aiomqtt.MqttError):
-                await client.__aexit__(None, None, None)
             raise OperatorError(
                 f"cannot connect to {self.config.host}:{self.config.port}: {exc}"
             ) from exc
-        self._client = client
-        self._reader = asyncio.create_task(self._read(client), name="operator-replies")
+        self._reader = asyncio.create_task(self._session.run(), name="operator-replies")
         log.info("operator channel on %s (mission %s)", self.config.topic_prefix, client.identifier)
+        if self.config.secret is None:
+            log.warning(
+                "operator replies are not authenticated: anyone who can publish on the broker "
+                "can answer (set %s, as the console does)",
+                SECRET_ENV,
+            )
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
+        self._closed = True
         if self._reader is not None:
             self._reader.cancel()
             with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
                 await asyncio.wait_for(self._reader, timeout=self.config.connect_timeout_s)
         self._fail_pending(OperatorError("operator channel closed"))
-        client, self._client = self._client, None
-        if client is not None:
-            with contextlib.suppress(aiomqtt.MqttError, asyncio.TimeoutError):
-                await asyncio.wait_for(
-                    client.__aexit__(None, None, None), timeout=self.config.connect_timeout_s
-                )
+        await self._session.close()
+
+    @property
+    def outages(self) -> int:
+        """Broker connections lost (and re-established, while the channel was open)."""
+        return self._session.outages
+
+    async def _republish(self, client: aiomqtt.Client) -> None:
+        """After a reconnect: the requests still waiting go out again (a reply to the first
+        copy and one to the second are the same answer; the later one is a duplicate)."""
+        for pending in list(self._pending.values()):
+            if not pending.future.done():
+                topic, qos = self.config.request_topic, self.config.qos
+                await client.publish(topic, pending.message, qos=qos)
 
     @property
     def pending(self) -> int:
@@ -245,8 +271,8 @@ class OperatorChannel:
         Raises :class:`OperatorTimeout` after ``timeout_s`` (default ``config.timeout_s``) and
         :class:`OperatorError` if the channel is closed or the broker connection is lost.
         """
-        if self._client is None or self._failure is not None:
-            raise OperatorError(f"operator channel not connected ({self._failure or 'closed'})")
+        if self._closed or self._reader is None:
+            raise OperatorError("operator channel not open")
         jpeg = encode_jpeg(image_rgb, self.config.jpeg_quality)
         height, width = image_rgb.shape[:2]
         request_id = str(uuid.uuid4())
@@ -264,24 +290,28 @@ class OperatorChannel:
             "timeout_s": float(self.config.timeout_s if timeout_s is None else timeout_s),
         }
         fields = ("step", "azimuth_deg", "frame_id", "width", "height")
+        text = json.dumps(message)
         pending = _Pending(
-            asyncio.get_running_loop().create_future(), {k: message[k] for k in fields}
+            asyncio.get_running_loop().create_future(), {k: message[k] for k in fields}, text
         )
         self._pending[request_id] = pending  # before publishing: a reply may beat the PUBACK
         timeout = self.config.timeout_s if timeout_s is None else timeout_s
         try:
             async with asyncio.timeout(timeout):
-                await self._client.publish(
-                    self.config.request_topic, json.dumps(message), qos=self.config.qos
-                )
+                client = self._session.client
+                if client is None:
+                    log.warning("operator request %s waits for the broker to return", request_id)
+                else:
+                    try:
+                        await client.publish(self.config.request_topic, text, qos=self.config.qos)
+                    except aiomqtt.MqttError as exc:  # the reconnect publishes it again
+                        log.warning("operator request %s not sent yet: %s", request_id, exc)
                 return await pending.future
         except TimeoutError:
             log.warning(
                 "operator request %s (step %d) timed out after %g s", request_id, step, timeout
             )
             raise OperatorTimeout(request_id, timeout) from None
-        except aiomqtt.MqttError as exc:
-            raise OperatorError(f"publishing request {request_id} failed: {exc}") from exc
         finally:
             # Timed out, cancelled or failed: a reply that still comes is late, not unknown.
             if request_id not in self._finished:
@@ -304,7 +334,8 @@ class OperatorChannel:
         failure is logged and never raised into the mission.
         """
         try:
-            if self._client is None or self._failure is not None:
+            client = self._session.client
+            if client is None:
                 raise OperatorError("not connected")
             message = status_message(
                 self.config.mission_id,
@@ -318,7 +349,7 @@ class OperatorChannel:
                 ap=ap,
             )
             async with asyncio.timeout(STATUS_TIMEOUT_S):
-                await self._client.publish(self.config.status_topic, json.dumps(message), qos=0)
+                await client.publish(self.config.status_topic, json.dumps(message), qos=0)
         except Exception as exc:  # anything at all: the flight must go on
             log.warning("status for step %d not published: %s", step, exc)
             return False
@@ -344,6 +375,7 @@ class OperatorChannel:
         received = time.monotonic()
         try:
             doc = parse_reply(payload)
+            check_signature(doc, self.config.secret)
             request_id = doc["request_id"]
             pending = self._pending.get(request_id)
             if pending is None or pending.future.done():
@@ -373,18 +405,6 @@ class OperatorChannel:
         self._finish(request_id, "answered")
         self.accepted += 1
         return answer
-
-    async def _read(self, client: aiomqtt.Client) -> None:
-        try:
-            async for message in client.messages:
-                payload = message.payload
-                if not isinstance(payload, bytes | bytearray):
-                    payload = str(payload).encode()
-                self.handle_reply(bytes(payload))
-        except aiomqtt.MqttError as exc:
-            log.error("operator channel lost its broker connection: %s", exc)
-            self._failure = exc
-            self._fail_pending(OperatorError(f"broker connection lost: {exc}"))
 
     def _fail_pending(self, error: BaseException) -> None:
         for pending in self._pending.values():

@@ -9,13 +9,14 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import select
 import signal
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,8 @@ class SitlProcessConfig:
     operator_silent: bool = False
     operator_hostile: tuple[str, ...] = ()
     """Malformed replies the simulated operator sends before each real one."""
+    operator_secret: str | None = field(default=None, repr=False)
+    """The mission's secret the simulated operator signs with (passed in its environment)."""
     log_path: Path | None = None
     """The simulator's stderr (its log); None: discarded."""
     start_timeout_s: float = 90.0
@@ -123,8 +126,14 @@ def running_sitl(cfg: SitlProcessConfig) -> Iterator[SitlProcess]:
         stderr = cfg.log_path.open("ab")
     # Its own session: a Ctrl-C in the terminal reaches the runner only, which then still has a
     # vehicle to bring home (the runner stops the simulator after landing).
+    from orbit.protocol import SECRET_ENV
+
+    env = dict(os.environ)
+    env.pop(SECRET_ENV, None)
+    if cfg.operator_secret is not None:
+        env[SECRET_ENV] = cfg.operator_secret
     proc = subprocess.Popen(
-        _command(cfg), stdout=subprocess.PIPE, stderr=stderr, start_new_session=True
+        _command(cfg), stdout=subprocess.PIPE, stderr=stderr, start_new_session=True, env=env
     )
     sitl = SitlProcess(proc, {})
     try:

@@ -10,6 +10,9 @@ One implementation means the console can never accept what the drone would refus
 from __future__ import annotations
 
 import base64
+import hashlib
+import hmac
+import json
 import math
 import time
 from collections.abc import Sequence
@@ -42,6 +45,12 @@ REJECT_UNKNOWN = "unknown request_id"
 REJECT_LATE = "late reply"
 REJECT_DUPLICATE = "duplicate reply"
 REJECT_BOX = "bad box"
+REJECT_AUTH = "not signed"
+
+SECRET_ENV = "CURIOSITY_OPERATOR_SECRET"
+"""The environment variable through which the mission's secret reaches the console and the
+simulated operator (never a command-line argument: those are visible to every user)."""
+SIGNED_FIELDS = ("version", "request_id", "visible", "box", "operator")
 
 
 class ReplyError(ValueError):
@@ -94,6 +103,30 @@ def parse_reply(payload: bytes) -> dict[str, Any]:
     elif box is not None:
         raise ReplyError(f"{REJECT_BOX}: visible is false but a box was given")
     return doc
+
+
+def reply_mac(doc: dict[str, Any], secret: str) -> str:
+    """The reply's signature: HMAC-SHA256 under the mission's secret over its fields in a
+    canonical JSON form (sorted keys, no spaces), so that only a party holding the secret can
+    train the drone, whoever else can publish on the broker."""
+    body = {k: doc.get(k) for k in SIGNED_FIELDS}
+    canonical = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hmac.new(secret.encode(), canonical.encode(), hashlib.sha256).hexdigest()
+
+
+def signed(reply: dict[str, Any], secret: str | None) -> dict[str, Any]:
+    """``reply`` with its ``mac`` when there is a secret (unchanged without one)."""
+    return reply if secret is None else {**reply, "mac": reply_mac(reply, secret)}
+
+
+def check_signature(doc: dict[str, Any], secret: str | None) -> None:
+    """Raise :class:`ReplyError` (``not signed``) unless the parsed reply carries the right
+    ``mac``; without a secret every reply passes."""
+    if secret is None:
+        return
+    mac = doc.get("mac")
+    if not isinstance(mac, str) or not hmac.compare_digest(mac, reply_mac(doc, secret)):
+        raise ReplyError(f"{REJECT_AUTH}: no valid signature for this mission")
 
 
 def parse_message(payload: bytes) -> dict[str, Any]:

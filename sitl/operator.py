@@ -14,23 +14,22 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import contextlib
 import json
 import logging
-import socket
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Self
 
 import aiomqtt
 import cv2
 import numpy as np
 
+from orbit.mqtt_session import NODELAY, Session
+from orbit.protocol import PROTOCOL_VERSION, signed
+
 log = logging.getLogger(__name__)
 
-PROTOCOL_VERSION = 1
-NODELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 
 Truth = Callable[[int], Sequence[float] | np.ndarray | None]
 """``truth(frame_id)``: the subject's true (x0, y0, x1, y1) in that frame; None if not visible."""
@@ -66,6 +65,8 @@ class SimulatedOperatorConfig:
     tls_ca_file: str | None = None
     client_id: str | None = None
     name: str = "simulated"
+    secret: str | None = field(default=None, repr=False)
+    """The mission's secret: its (valid) replies are signed with it."""
     latency_s: float = 0.0
     noise_px: float = 0.0
     refusal_rate: float = 0.0
@@ -113,7 +114,13 @@ class SimulatedOperator:
         self.refused = 0
         self.bad_requests = 0
         self._rng = np.random.default_rng(config.seed)
-        self._client: aiomqtt.Client | None = None
+        self._session = Session(
+            "simulated operator",
+            self._make_client,
+            [(config.request_topic, config.qos)],
+            self._on_request,
+            timeout_s=config.connect_timeout_s,
+        )
         self._reader: asyncio.Task[None] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
 
@@ -133,21 +140,10 @@ class SimulatedOperator:
         )
 
     async def __aenter__(self) -> Self:
-        client = self._make_client()
-        await client.__aenter__()
-        try:
-            # Subscribed (SUBACK received) before returning, so no request sent after is missed.
-            await client.subscribe(
-                self.config.request_topic,
-                qos=self.config.qos,
-                timeout=self.config.connect_timeout_s,
-            )
-        except BaseException:
-            with contextlib.suppress(aiomqtt.MqttError):
-                await client.__aexit__(None, None, None)
-            raise
-        self._client = client
-        self._reader = asyncio.create_task(self._read(client), name="sim-operator")
+        # Subscribed (SUBACK received) before returning, so no request sent after is missed;
+        # after a broker outage it reconnects and subscribes again by itself.
+        await self._session.connect()
+        self._reader = asyncio.create_task(self._session.run(), name="sim-operator")
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
@@ -157,28 +153,16 @@ class SimulatedOperator:
         tasks = [t for t in [self._reader, *self._tasks] if t is not None]
         if tasks:
             await asyncio.wait(tasks, timeout=self.config.connect_timeout_s)
-        client, self._client = self._client, None
-        if client is not None:
-            with contextlib.suppress(aiomqtt.MqttError, TimeoutError):
-                await asyncio.wait_for(
-                    client.__aexit__(None, None, None), timeout=self.config.connect_timeout_s
-                )
+        await self._session.close()
 
-    async def _read(self, client: aiomqtt.Client) -> None:
-        try:
-            async for message in client.messages:
-                payload = message.payload
-                if not isinstance(payload, bytes | bytearray):
-                    payload = str(payload).encode()
-                request = self._parse_request(bytes(payload))
-                if request is None:
-                    continue
-                # One task per request: a slow answer must not hold up the next request.
-                task = asyncio.create_task(self._answer(client, request))
-                self._tasks.add(task)
-                task.add_done_callback(self._tasks.discard)
-        except aiomqtt.MqttError as exc:
-            log.error("simulated operator lost the broker: %s", exc)
+    def _on_request(self, _topic: str, payload: bytes) -> None:
+        request = self._parse_request(payload)
+        if request is None:
+            return
+        # One task per request: a slow answer must not hold up the next request.
+        task = asyncio.create_task(self._answer(request))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     def _parse_request(self, payload: bytes) -> dict[str, Any] | None:
         """The request if it is well formed (as a person could read it); None otherwise."""
@@ -216,7 +200,10 @@ class SimulatedOperator:
                 box = noisy
         return [round(float(v), 2) for v in box]
 
-    async def _publish(self, client: aiomqtt.Client, payload: str | bytes) -> None:
+    async def _publish(self, payload: str | bytes) -> None:
+        client = self._session.client
+        if client is None:
+            raise aiomqtt.MqttError("no broker connection")
         await client.publish(
             self.config.reply_topic,
             payload,
@@ -224,7 +211,7 @@ class SimulatedOperator:
             timeout=self.config.connect_timeout_s,
         )
 
-    async def _answer(self, client: aiomqtt.Client, req: dict[str, Any]) -> None:
+    async def _answer(self, req: dict[str, Any]) -> None:
         try:
             if self.config.latency_s > 0:
                 await asyncio.sleep(self.config.latency_s)
@@ -244,15 +231,15 @@ class SimulatedOperator:
                 "box": box,
                 "operator": self.config.name,
             }
-            valid = json.dumps(reply)
+            valid = json.dumps(signed(reply, self.config.secret))
             for variant in self.config.hostile:
                 if variant != "duplicate":
-                    await self._publish(client, hostile_payload(variant, req))
+                    await self._publish(hostile_payload(variant, req))
                     self.hostile_sent += 1
-            await self._publish(client, valid)
+            await self._publish(valid)
             self.replies_sent += 1
             if "duplicate" in self.config.hostile:
-                await self._publish(client, valid)
+                await self._publish(valid)
                 self.hostile_sent += 1
         except aiomqtt.MqttError as exc:
             log.error("simulated operator could not reply to %s: %s", req["request_id"], exc)

@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import signal
 import sys
 from dataclasses import dataclass, replace
@@ -24,6 +25,7 @@ from typing import Any
 import pymap3d
 
 from orbit.geometry import OrbitConfig
+from orbit.protocol import SECRET_ENV
 from scenes.world import SceneConfig, generate_scene
 from sitl.camera import SimCamera, SimCameraConfig
 from sitl.mavlink_vehicle import MavlinkVehicle
@@ -162,6 +164,7 @@ class SitlService:
             refusal_rate=1.0 if cfg.operator_silent else 0.0,
             seed=cfg.seed,
             hostile=cfg.operator_hostile,
+            secret=os.environ.get(SECRET_ENV),
         )
         async with SimulatedOperator(op_cfg, self.camera.truth):
             await stop.wait()

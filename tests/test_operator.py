@@ -374,3 +374,76 @@ def test_recover_rebuilds_coco_from_answers(tmp_path: Path) -> None:
     assert len(AnnotationLog(tmp_path)) == 4
     with pytest.raises(ValueError):
         restored.record(make_answer(4, [1.0, 1.0, 5.0, 5.0]), view(0)[:100])
+
+
+def test_a_broker_restart_is_ridden_through_by_both_sides() -> None:
+    """The broker goes away mid-mission and comes back on the same port: the channel and the
+    simulated operator reconnect by themselves, and a request made during the outage is
+    published again and answered once the broker is back."""
+    from flight.broker import free_port
+
+    port = free_port()
+    _, sim = configs(port, "restart")
+    cfg = OperatorConfig(port=port, mission_id="restart", timeout_s=15.0)
+    first = MosquittoBroker(port=port).start()
+
+    async def main() -> tuple[OperatorAnswer, OperatorAnswer, int]:
+        async with SimulatedOperator(sim, TRUTH.get) as human, OperatorChannel(cfg) as channel:
+            before = await channel.request(view(), 0, 0.0, 7)
+            first.stop()  # the broker dies
+            await wait_until(lambda: channel.outages == 1, timeout=10.0)
+            asked = asyncio.create_task(channel.request(view(), 1, 12.0, 7))
+            await asyncio.sleep(0.5)  # the request waits: nothing to publish to
+            with MosquittoBroker(port=port):  # back, on the same port
+                after = await asked
+            return before, after, len(human.requests)
+
+    try:
+        before, after, seen = run(main(), timeout=60.0)
+    finally:
+        first.stop()
+    assert before.visible and after.visible and after.step == 1
+    np.testing.assert_allclose(after.box, TRUTH[7])
+    assert seen == 2
+
+
+def test_without_the_missions_secret_no_reply_is_accepted(mosquitto: MosquittoBroker) -> None:
+    """A client on the broker that lacks the mission's secret cannot train the drone: its
+    replies (unsigned, or signed with another secret) are refused; the operator's are not."""
+    import json
+
+    import aiomqtt
+
+    from orbit.protocol import REJECT_AUTH, signed
+
+    cfg = OperatorConfig(port=mosquitto.port, mission_id="auth", timeout_s=2.0, secret="s3cret")
+    _, sim = configs(mosquitto.port, "auth", secret="s3cret")
+
+    async def intruder_answers(channel: OperatorChannel) -> None:
+        async with aiomqtt.Client("127.0.0.1", mosquitto.port) as intruder:
+            await intruder.subscribe(cfg.request_topic, qos=1)
+            async for message in intruder.messages:
+                request = json.loads(message.payload)
+                reply = {"version": 1, "request_id": request["request_id"], "visible": True,
+                         "box": [1.0, 1.0, 50.0, 50.0], "operator": "intruder"}  # fmt: skip
+                for forged in (reply, signed(reply, "guessed"), {**reply, "mac": "00" * 32}):
+                    await intruder.publish(cfg.reply_topic, json.dumps(forged), qos=1)
+                return
+
+    async def main() -> tuple[OperatorAnswer | None, OperatorAnswer, OperatorChannel]:
+        async with OperatorChannel(cfg) as channel:
+            task = asyncio.create_task(intruder_answers(channel))
+            await asyncio.sleep(0.3)  # the intruder is subscribed
+            with pytest.raises(OperatorTimeout):
+                await channel.request(view(), 0, 0.0, 7, timeout_s=1.5)
+            await task
+            intruded = channel.accepted
+            async with SimulatedOperator(sim, TRUTH.get):
+                answer = await channel.request(view(), 1, 12.0, 7)
+            return intruded, answer, channel
+
+    intruded, answer, channel = run(main())
+    assert intruded == 0
+    assert answer.operator == "simulated" and channel.accepted == 1
+    reasons = [reason for reason, _ in channel.rejected]
+    assert len(reasons) == 3 and all(r.startswith(REJECT_AUTH) for r in reasons)
