@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import resource
 import signal
 import time
 import uuid
@@ -473,6 +474,7 @@ class Mission:
             "faults": self.faults,
             "safe_state": self.safe_state,
             "signals": self.signals,
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "final": self.final,
             "fence": asdict(self.config.fence),
         }
