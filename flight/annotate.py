@@ -106,7 +106,14 @@ async def annotate_with_console(
             from flight.broker import start_broker
 
             broker = stack.enter_context(start_broker("embedded"))
-            operator = OperatorConfig(host=broker.host, port=broker.port, mission_id="annotate")
+            username, password = broker.credentials or (None, None)
+            operator = OperatorConfig(
+                host=broker.host,
+                port=broker.port,
+                mission_id="annotate",
+                username=username,
+                password=password,
+            )
         if console is None:
             return await annotate(directory, operator, ask_timeout_s)
         server = Console(replace(console, operator=operator))

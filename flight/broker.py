@@ -1,7 +1,10 @@
 """Start an MQTT broker on loopback for tests and the ``fly --sitl`` demo.
 
 Two kinds, both bound to 127.0.0.1 only (a demo broker must never be reachable from the network
-the drone's radio is on) and both on a random free port (so tests can run side by side):
+the drone's radio is on) and both on a random free port (so tests can run side by side). Both
+take ``users`` (name -> password) and then refuse anonymous clients; :func:`start_broker`, which
+the product uses, always gives them one generated user, so that another program on the laptop
+cannot publish on the operator's topics:
 
 * :class:`MosquittoBroker`: a ``mosquitto`` subprocess with a generated configuration that sets
   ``set_tcp_nodelay true`` (Nagle's algorithm otherwise adds ~40 ms to each direction of the
@@ -10,7 +13,9 @@ the drone's radio is on) and both on a random free port (so tests can run side b
 * :class:`EmbeddedBroker`: the pure-Python ``amqtt`` broker, run in-process on its own event loop
   in a daemon thread, so the demo needs no system package. amqtt speaks MQTT 3.1.1 only, which is
   why the operator protocol carries its correlation id in the payload instead of MQTT 5
-  properties. asyncio sets TCP_NODELAY on its sockets itself.
+  properties. asyncio sets TCP_NODELAY on its sockets itself. Its users are checked by
+  :class:`flight.broker_auth.PasswordAuthPlugin` (amqtt's own file plugin wants argon2 hashes
+  on disk).
 
 :func:`start_broker` picks one: ``"embedded"`` falls back to mosquitto when amqtt is missing.
 """
@@ -20,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import secrets
 import shutil
 import socket
 import subprocess
@@ -31,10 +37,14 @@ from dataclasses import astuple, dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol, Self
 
+from flight.runtime import die_with_parent
+
 log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
 START_TIMEOUT_S = 5.0
+DEMO_USER = "curiosity"
+"""The one user :func:`start_broker` creates (with a fresh random password each time)."""
 
 
 class BrokerError(RuntimeError):
@@ -46,8 +56,14 @@ class Broker(Protocol):
 
     host: str
     port: int
+    credentials: tuple[str, str] | None
+    """``(username, password)`` of a user the broker accepts; None if it is anonymous."""
 
     def stop(self) -> None: ...
+
+
+def _first_user(users: Mapping[str, str] | None) -> tuple[str, str] | None:
+    return next(iter((users or {}).items()), None)
 
 
 def free_port(host: str = LOOPBACK) -> int:
@@ -121,6 +137,7 @@ class MosquittoBroker:
         self.log_path = self._dir / "mosquitto.log"
         self._proc: subprocess.Popen[bytes] | None = None
         self.password_file: Path | None = None
+        self.credentials = _first_user(users)
         if password_file is not None:
             self.password_file = self._readable_copy(Path(password_file), "passwd")
         for name, secret in (users or {}).items():
@@ -182,6 +199,7 @@ class MosquittoBroker:
                     stdout=out,
                     stderr=subprocess.STDOUT,
                     stdin=subprocess.DEVNULL,
+                    preexec_fn=die_with_parent,  # a killed runner leaves no broker behind
                 )
             proc = self._proc
             deadline = time.monotonic() + START_TIMEOUT_S
@@ -238,12 +256,15 @@ class EmbeddedBroker:
     """amqtt on ``127.0.0.1:<free port>`` in a daemon thread with its own event loop.
 
     Its own loop keeps broker work from being starved by (or starving) the caller's loop, and lets
-    synchronous code such as a CLI or a pytest fixture start it. Anonymous access only.
+    synchronous code such as a CLI or a pytest fixture start it. Anonymous unless ``users``
+    (name -> password) is given.
     """
 
-    def __init__(self, *, port: int = 0) -> None:
+    def __init__(self, *, port: int = 0, users: Mapping[str, str] | None = None) -> None:
         self.host = LOOPBACK
         self.port = port
+        self.users = dict(users or {})
+        self.credentials = _first_user(users)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._broker: Any = None
@@ -258,13 +279,14 @@ class EmbeddedBroker:
         return True
 
     def _config(self) -> dict[str, Any]:
-        return {
-            "listeners": {"default": {"type": "tcp", "bind": f"{self.host}:{self.port}"}},
-            # Only the anonymous-auth plugin: the $SYS and packet-logging plugins cost time.
-            "plugins": {
-                "amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}
-            },
-        }
+        # One auth plugin and nothing else: the $SYS and packet-logging plugins cost time.
+        if self.users:
+            plugins = {"flight.broker_auth.PasswordAuthPlugin": {"users": self.users}}
+        else:
+            anonymous = "amqtt.plugins.authentication.AnonymousAuthPlugin"
+            plugins = {anonymous: {"allow_anonymous": True}}
+        listener = {"type": "tcp", "bind": f"{self.host}:{self.port}"}
+        return {"listeners": {"default": listener}, "plugins": plugins}
 
     def start(self) -> Self:
         """Start the broker thread; returns once the listener is bound."""
@@ -334,14 +356,16 @@ BrokerKind = Literal["mosquitto", "embedded"]
 
 
 def start_broker(kind: BrokerKind = "embedded") -> MosquittoBroker | EmbeddedBroker:
-    """A started broker of ``kind``; ``"embedded"`` uses mosquitto when amqtt is not installed.
+    """A started broker of ``kind`` that admits one user, :data:`DEMO_USER` with a fresh random
+    password (``broker.credentials``); ``"embedded"`` uses mosquitto when amqtt is missing.
 
     The caller stops it (``with start_broker() as broker:`` does).
     """
+    users = {DEMO_USER: secrets.token_urlsafe(18)}
     if kind == "embedded":
         if EmbeddedBroker.available():
-            return EmbeddedBroker().start()
+            return EmbeddedBroker(users=users).start()
         log.warning("amqtt is not installed; the embedded broker is a mosquitto subprocess")
     elif kind != "mosquitto":
         raise ValueError(f"unknown broker kind {kind!r}")
-    return MosquittoBroker().start()
+    return MosquittoBroker(users=users).start()

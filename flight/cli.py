@@ -9,7 +9,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import secrets
 import signal
 import uuid
@@ -18,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from agent.idle import IdleConfig
+from flight.console_cli import add_broker_login_arguments, operator_login
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
@@ -54,10 +54,12 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
         metavar="V1,V2",
         help="with --sitl: malformed replies the simulated operator sends first",
     )
-    p.add_argument("--mqtt", type=host_port, help="operator broker HOST:PORT")
-    p.add_argument("--mqtt-user", default=None)
-    p.add_argument("--mqtt-password", default=None)
-    p.add_argument("--mqtt-ca", default=None, help="CA file: use TLS")
+    p.add_argument(
+        "--mqtt",
+        type=host_port,
+        help="operator broker HOST:PORT (without it, and without --sitl, nobody answers)",
+    )
+    add_broker_login_arguments(p)
     p.add_argument("--mission-id", default=None, help="operator topic namespace")
     p.add_argument(
         "--operator-timeout",
@@ -98,7 +100,6 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
 def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
     from flight.mission import MissionConfig
     from flight.operator import OperatorConfig
-    from orbit.protocol import SECRET_ENV
 
     mission_id = args.mission_id or uuid.uuid4().hex[:12]
     operator = None
@@ -108,10 +109,7 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
             port=args.mqtt[1],
             mission_id=mission_id,
             timeout_s=operator_timeout(args),
-            username=args.mqtt_user,
-            password=args.mqtt_password,
-            tls_ca_file=args.mqtt_ca,
-            secret=getattr(args, "operator_secret", None) or os.environ.get(SECRET_ENV),
+            **operator_login(args),
         )
     values = dict(
         connect=args.connect,
@@ -154,6 +152,8 @@ def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[s
     args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
     args.operator_secret = secrets.token_hex(16)  # this mission's: the console and sim share it
     with start_broker(broker_kind or args.broker) as broker:  # type: ignore[attr-defined]
+        # The broker admits only its generated user: the runner, the console and the simulator.
+        args.mqtt_user, args.mqtt_password = broker.credentials or (None, None)
         sitl_cfg = sitl_process_config(
             args,
             mqtt=(broker.host, broker.port),
@@ -163,6 +163,7 @@ def fly_sitl(args: argparse.Namespace, broker_kind: str | None = None) -> dict[s
             operator_silent=args.sitl_operator_silent or args.console is not None,
             operator_hostile=tuple(v for v in args.sitl_operator_hostile.split(",") if v),
             operator_secret=args.operator_secret,
+            mqtt_credentials=broker.credentials,
         )
         with running_sitl(sitl_cfg) as sitl, serving_console(args, broker.host, broker.port):
             info = sitl.info
@@ -185,10 +186,10 @@ def serving_console(args: argparse.Namespace, host: str, port: int) -> Iterator[
         return
     from flight.console import ConsoleConfig, console_thread
     from flight.operator import OperatorConfig
-    from orbit.protocol import SECRET_ENV
 
-    secret = getattr(args, "operator_secret", None) or os.environ.get(SECRET_ENV)
-    operator = OperatorConfig(host=host, port=port, mission_id=args.mission_id, secret=secret)
+    operator = OperatorConfig(
+        host=host, port=port, mission_id=args.mission_id, **operator_login(args)
+    )
     with console_thread(ConsoleConfig(operator=operator, port=args.console)) as console:
         log.info("operator console: open %s", console.url)
         yield

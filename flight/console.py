@@ -85,9 +85,10 @@ class ConsoleConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be in [0, 65535], got {self.port}")
-        if min(self.max_pending, self.max_pending_bytes) < 1 or min(
-            self.send_timeout_s, self.reconnect_s
-        ) <= 0:
+        if (
+            min(self.max_pending, self.max_pending_bytes) < 1
+            or min(self.send_timeout_s, self.reconnect_s) <= 0
+        ):
             raise ValueError(
                 "max_pending, max_pending_bytes, send_timeout_s and reconnect_s must be positive"
             )
@@ -97,6 +98,21 @@ class ConsoleConfig:
 class _Waiting:
     request: dict[str, Any]
     deadline: float | None  # monotonic; from the request's timeout_s, None if it has none
+
+
+class _PeerGoneFilter(logging.Filter):
+    """websockets logs a connection that closes mid-handshake (a half-open socket, a port
+    scan, a browser giving up) as an ERROR with a traceback; it is the peer's doing and
+    harmless, so it becomes one INFO line naming what happened."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        gone = (EOFError, ConnectionError, TimeoutError)
+        if any(isinstance(e, gone) for e in (exc, getattr(exc, "__cause__", None))):
+            record.msg = f"{record.getMessage()}: the peer went away ({exc!r})"
+            record.args, record.exc_info, record.exc_text = None, None, None
+            record.levelno, record.levelname = logging.INFO, "INFO"
+        return True
 
 
 def _dumps(kind: str, **fields: Any) -> str:
@@ -137,6 +153,8 @@ class Console:
         http_log = logging.getLogger(f"{__name__}.http")
         if http_log.level == logging.NOTSET:  # websockets logs each page load as "rejected"
             http_log.setLevel(logging.WARNING)
+        if not any(isinstance(f, _PeerGoneFilter) for f in http_log.filters):
+            http_log.addFilter(_PeerGoneFilter())
         async with serve(
             self._page_session,
             cfg.host,
@@ -237,6 +255,9 @@ class Console:
             client = self._client
             if client is None:
                 raise ReplyError("not sent: no broker connection (the answer is kept; try again)")
+            # Off the waiting list before it is sent: the broker's echo of this very reply may
+            # arrive before the publish returns, and must not read as "answered by another".
+            del self._waiting[request_id]
             try:
                 await client.publish(
                     self.config.operator.reply_topic,
@@ -245,6 +266,7 @@ class Console:
                     timeout=self.config.send_timeout_s,
                 )
             except (aiomqtt.MqttError, TimeoutError) as exc:
+                self._waiting.setdefault(request_id, waiting)  # still asked: try again
                 raise ReplyError(f"not sent: {exc} (the answer is kept; try again)") from exc
         except Exception as exc:  # ReplyError, or a fault of ours: the page hears either way
             reason = str(exc) if isinstance(exc, ReplyError) else f"not handled ({exc!r})"
@@ -255,7 +277,6 @@ class Console:
             log.warning("console refused an answer: %s; %r", reason, excerpt)
             await self._send(page, _dumps("refused", request_id=request_id, reason=reason))
             return
-        self._waiting.pop(request_id, None)
         self.published.append(reply)
         log.info("answer to %s published (%s)", request_id, "box" if box is not None else "none")
         self._broadcast(_dumps("answered", request_id=request_id, reply=reply))

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from orbit.cli_args import host_port, port
+from orbit.protocol import PASSWORD_ENV, SECRET_ENV, USER_ENV
 
 if TYPE_CHECKING:  # heavy imports stay inside the commands (``curiosity --help`` is instant)
     from flight.console import ConsoleConfig
@@ -18,10 +19,30 @@ if TYPE_CHECKING:  # heavy imports stay inside the commands (``curiosity --help`
 log = logging.getLogger(__name__)
 
 
-def _broker_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mqtt-user", default=None)
-    p.add_argument("--mqtt-password", default=None)
+def add_broker_login_arguments(p: argparse.ArgumentParser) -> None:
+    """The broker's username, password and CA file, for every command that talks to it."""
+    p.add_argument("--mqtt-user", default=None, help=f"broker username (default: ${USER_ENV})")
+    p.add_argument(
+        "--mqtt-password",
+        default=None,
+        help=f"broker password (default: ${PASSWORD_ENV}, which keeps it out of `ps`)",
+    )
     p.add_argument("--mqtt-ca", default=None, help="CA file: use TLS")
+
+
+def operator_login(args: argparse.Namespace) -> dict[str, str | None]:
+    """``OperatorConfig`` fields for the broker login and the mission's secret: the command
+    line's, else the environment's (``fly --sitl`` sets ``args.operator_secret`` itself)."""
+    return {
+        "username": args.mqtt_user or os.environ.get(USER_ENV),
+        "password": args.mqtt_password or os.environ.get(PASSWORD_ENV),
+        "tls_ca_file": args.mqtt_ca,
+        "secret": getattr(args, "operator_secret", None) or os.environ.get(SECRET_ENV),
+    }
+
+
+def _broker_args(p: argparse.ArgumentParser) -> None:
+    add_broker_login_arguments(p)
     p.add_argument("--host", default="127.0.0.1", help="HTTP bind address of the console")
     p.add_argument("--port", type=port, default=8080, help="HTTP port of the console (0: any)")
     p.add_argument("--operator-name", default="console", help="who answers, for the log")
@@ -52,16 +73,9 @@ def add_annotate_arguments(p: argparse.ArgumentParser) -> None:
 
 def _operator(args: argparse.Namespace) -> OperatorConfig:
     from flight.operator import OperatorConfig
-    from orbit.protocol import SECRET_ENV
 
     return OperatorConfig(
-        host=args.mqtt[0],
-        port=args.mqtt[1],
-        mission_id=args.mission_id,
-        username=args.mqtt_user,
-        password=args.mqtt_password,
-        tls_ca_file=args.mqtt_ca,
-        secret=os.environ.get(SECRET_ENV),
+        host=args.mqtt[0], port=args.mqtt[1], mission_id=args.mission_id, **operator_login(args)
     )
 
 

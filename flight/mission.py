@@ -438,6 +438,9 @@ class Mission:
         recording.log_orbit(self.rec, ring, [0.0, 0.0, 0.0])
         try:
             if cfg.operator is None:
+                warning = "no operator channel (--mqtt): every request will go unanswered"
+                log.warning("%s", warning)
+                recording.log_event(self.rec, 0, warning, "WARN")
                 await self._with_link(None)
             else:
                 async with OperatorChannel(cfg.operator) as channel:

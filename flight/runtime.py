@@ -1,10 +1,13 @@
-"""Small pieces of the mission runner's plumbing: phase timings and interrupt handling."""
+"""Small pieces of the mission runner's plumbing: phase timings, interrupt handling, and
+children that die with the runner."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import signal
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -63,3 +66,21 @@ def interrupts(on_signal: Callable[[int], None]) -> Iterator[None]:
     finally:
         for signum in installed:
             loop.remove_signal_handler(signum)
+
+
+PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal a process gets when the thread that started it dies."""
+
+
+def die_with_parent() -> None:
+    """``preexec_fn`` for the runner's children (the simulator, a mosquitto it starts): SIGTERM
+    them when the runner dies, even by SIGKILL, which no handler of ours can see. They run in
+    their own session so that a terminal's Ctrl-C reaches only the runner, which then still has
+    a vehicle to land; this keeps them from outliving it. Linux only; elsewhere a no-op.
+
+    The signal is tied to the starting *thread*: start children from a thread that lives as
+    long as they should (the main thread, in the CLI and the tests)."""
+    if not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flight.runtime import die_with_parent
+
 log = logging.getLogger(__name__)
 
 
@@ -41,6 +43,8 @@ class SitlProcessConfig:
     """Malformed replies the simulated operator sends before each real one."""
     operator_secret: str | None = field(default=None, repr=False)
     """The mission's secret the simulated operator signs with (passed in its environment)."""
+    mqtt_credentials: tuple[str, str] | None = field(default=None, repr=False)
+    """Username and password on the broker (passed in the environment, like the secret)."""
     log_path: Path | None = None
     """The simulator's stderr (its log); None: discarded."""
     start_timeout_s: float = 90.0
@@ -125,15 +129,22 @@ def running_sitl(cfg: SitlProcessConfig) -> Iterator[SitlProcess]:
         cfg.log_path.parent.mkdir(parents=True, exist_ok=True)
         stderr = cfg.log_path.open("ab")
     # Its own session: a Ctrl-C in the terminal reaches the runner only, which then still has a
-    # vehicle to bring home (the runner stops the simulator after landing).
-    from orbit.protocol import SECRET_ENV
+    # vehicle to bring home (the runner stops the simulator after landing); and it dies with
+    # the runner, however the runner ends.
+    from orbit.protocol import PASSWORD_ENV, SECRET_ENV, USER_ENV
 
-    env = dict(os.environ)
-    env.pop(SECRET_ENV, None)
+    env = {k: v for k, v in os.environ.items() if k not in (SECRET_ENV, USER_ENV, PASSWORD_ENV)}
     if cfg.operator_secret is not None:
         env[SECRET_ENV] = cfg.operator_secret
+    if cfg.mqtt_credentials is not None:
+        env[USER_ENV], env[PASSWORD_ENV] = cfg.mqtt_credentials
     proc = subprocess.Popen(
-        _command(cfg), stdout=subprocess.PIPE, stderr=stderr, start_new_session=True, env=env
+        _command(cfg),
+        stdout=subprocess.PIPE,
+        stderr=stderr,
+        start_new_session=True,
+        env=env,
+        preexec_fn=die_with_parent,
     )
     sitl = SitlProcess(proc, {})
     try:

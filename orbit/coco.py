@@ -165,9 +165,7 @@ def check_document(doc: Any, path: Path) -> None:
             _require(key in img, path, f"{where} lacks '{key}'")
         _require(_is_int(img["id"]), path, f"{where}.id must be an integer")
         name = img["file_name"]
-        _require(
-            isinstance(name, str) and 0 < len(name) <= 255, path, f"{where}.file_name bad"
-        )
+        _require(isinstance(name, str) and 0 < len(name) <= 255, path, f"{where}.file_name bad")
         parts = Path(name).parts
         _require(
             not Path(name).is_absolute() and ".." not in parts and "\\" not in name,
@@ -175,9 +173,7 @@ def check_document(doc: Any, path: Path) -> None:
             f"{where}.file_name {name!r} must be a path inside the scene directory",
         )
         az = img["azimuth_deg"]
-        _require(
-            type(az) in (int, float) and math.isfinite(az), path, f"{where}.azimuth_deg bad"
-        )
+        _require(type(az) in (int, float) and math.isfinite(az), path, f"{where}.azimuth_deg bad")
     for k, ann in enumerate(annotations):
         where = f"annotations[{k}]"
         _require(isinstance(ann, dict), path, f"{where} must be an object")

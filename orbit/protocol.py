@@ -50,6 +50,10 @@ REJECT_AUTH = "not signed"
 SECRET_ENV = "CURIOSITY_OPERATOR_SECRET"
 """The environment variable through which the mission's secret reaches the console and the
 simulated operator (never a command-line argument: those are visible to every user)."""
+USER_ENV = "CURIOSITY_MQTT_USER"
+PASSWORD_ENV = "CURIOSITY_MQTT_PASSWORD"
+"""The broker's username and password, when the command line does not give them; the way
+``fly --sitl`` hands its broker's generated credentials to the simulated operator."""
 SIGNED_FIELDS = ("version", "request_id", "visible", "box", "operator")
 
 

@@ -25,7 +25,7 @@ from typing import Any
 import pymap3d
 
 from orbit.geometry import OrbitConfig
-from orbit.protocol import SECRET_ENV
+from orbit.protocol import PASSWORD_ENV, SECRET_ENV, USER_ENV
 from scenes.world import SceneConfig, generate_scene
 from sitl.camera import SimCamera, SimCameraConfig
 from sitl.mavlink_vehicle import MavlinkVehicle
@@ -165,6 +165,8 @@ class SitlService:
             seed=cfg.seed,
             hostile=cfg.operator_hostile,
             secret=os.environ.get(SECRET_ENV),
+            username=os.environ.get(USER_ENV),
+            password=os.environ.get(PASSWORD_ENV),
         )
         async with SimulatedOperator(op_cfg, self.camera.truth):
             await stop.wait()

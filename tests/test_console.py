@@ -11,10 +11,13 @@ screenshot the flight test takes.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import http.client
 import json
+import logging
 import os
 import shutil
+import socket
 import threading
 import time
 from collections.abc import Coroutine, Iterator
@@ -58,11 +61,12 @@ class Background:
         self.thread.join(5.0)
 
 
-@pytest.fixture(scope="module")
-def drone(demo_broker: Any) -> Iterator[tuple[OperatorConfig, Any, Background]]:
-    """The console on a broker, and the drone's channel open on a background loop."""
+@pytest.fixture(scope="module", params=["mosquitto", "embedded"])
+def drone(request: pytest.FixtureRequest) -> Iterator[tuple[OperatorConfig, Any, Background]]:
+    """The console on each kind of broker (they order a reply's echo and its PUBACK
+    differently), and the drone's channel open on a background loop."""
     bg = Background()
-    broker = demo_broker
+    broker = request.getfixturevalue(request.param)
     op = OperatorConfig(host=broker.host, port=broker.port, mission_id="console", timeout_s=20)
     channel = OperatorChannel(op)
     bg.submit(channel.__aenter__()).result(10)
@@ -235,6 +239,48 @@ def test_other_sites_cannot_answer(drone: Any) -> None:
     assert response.status == 200 and response.getheader("Content-Type").startswith("text/html")
     with connect(f"ws://127.0.0.1:{port}/ws", open_timeout=5) as ws:
         assert json.loads(ws.recv(timeout=5))["type"] == "hello"
+
+
+def test_a_page_hears_its_own_answer_as_answered_not_withdrawn(drone: Any) -> None:
+    """The broker echoes the console's reply back to it, perhaps before the publish returns:
+    that echo must not reach the page as "withdrawn: answered by someone"."""
+    from websockets.sync.client import connect
+
+    channel, console, bg = drone
+    with connect(console.url.replace("http", "ws") + "ws", open_timeout=5) as ws:
+        asked = bg.submit(channel.request(view(96, 64), 11, 132.0, 110))
+        seen: list[dict[str, Any]] = []
+        while not any(m["type"] == "request" for m in seen):
+            seen.append(json.loads(ws.recv(timeout=10)))
+        rid = next(m for m in seen if m["type"] == "request")["request"]["request_id"]
+        ws.send(json.dumps({"version": 1, "request_id": rid, "visible": False, "box": None}))
+        assert asked.result(10).visible is False
+        after: list[dict[str, Any]] = []
+        while not any(m.get("request_id") == rid for m in after):
+            after.append(json.loads(ws.recv(timeout=10)))
+        with contextlib.suppress(TimeoutError):  # anything else about it that follows
+            while True:
+                after.append(json.loads(ws.recv(timeout=0.5)))
+    about = [m["type"] for m in after if m.get("request_id") == rid]
+    assert about == ["answered"]
+
+
+def test_a_half_open_connection_leaves_no_traceback(
+    drone: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A socket that sends half a request and goes away is the peer's business: one line."""
+    _, console, _ = drone
+    port = int(console.url.rsplit(":", 1)[1].strip("/"))
+    with caplog.at_level("INFO"):
+        for partial in (b"", b"GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\n"):
+            with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+                sock.sendall(partial)
+        deadline = time.monotonic() + 5  # a bound: the server notices the close
+        while "peer went away" not in caplog.text and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert "peer went away" in caplog.text
+    assert "Traceback" not in caplog.text
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
 
 
 def test_status_publishing_never_raises(caplog: pytest.LogCaptureFixture) -> None:

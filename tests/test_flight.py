@@ -360,6 +360,26 @@ def test_every_interrupt_ends_the_flight_safely_and_truthfully(
     assert _processes_naming(out / "space") == []  # the simulator did not outlive the runner
 
 
+@pytest.mark.slow
+def test_the_simulator_dies_with_a_killed_runner(tmp_path: Path) -> None:
+    """SIGKILL cannot be handled: the children must not outlive the runner all the same."""
+    out = tmp_path / "killed"
+    runner = Runner(out, clock_rate=8.0)
+    try:
+        runner.wait_for("orbit begins")
+        children = _processes_naming(out / "space")
+        assert children, "the simulator was not found running"
+        runner.proc.kill()
+        assert runner.proc.wait(timeout=10.0) == -signal.SIGKILL
+        deadline = time.monotonic() + 15.0  # a bound: the simulator stops on SIGTERM
+        while _processes_naming(out / "space") and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        if runner.proc.poll() is None:
+            runner.proc.kill()
+    assert _processes_naming(out / "space") == []
+
+
 def _processes_naming(path: Path) -> list[int]:
     """Pids of the processes whose command line names ``path``."""
     found = []
@@ -461,3 +481,23 @@ def test_a_dead_camera_or_broker_is_found_before_arming(tmp_path: Path, start_si
         assert summary["steps"] == 0 and summary["visited"] == []
         assert summary["safe_state"] in ("not flown", "on ground")
         assert summary["final"] in (None, {"armed": False, "landed": "ON_GROUND"})
+
+
+@pytest.mark.slow
+def test_without_an_operator_channel_fly_says_so_and_flies(
+    tmp_path: Path, start_sitl: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """--mqtt is optional: without it the flight warns at the start that nobody will answer,
+    counts each request as unanswered, and lands as usual."""
+    sitl = start_sitl(seed=3, clock_rate=8.0)
+    info = sitl.info
+    out = tmp_path / "alone"
+    flags = ["--connect", info["mavlink"], "--subject", ",".join(map(str, info["subject"]))]
+    flags += ["--camera", info["camera"], "--steps", "2", "--policy", "jump7"]
+    with caplog.at_level("WARNING"):
+        assert main(["fly", *flags, "--out", str(out)]) == 0
+    assert "every request will go unanswered" in caplog.text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["requests"] >= 1 and summary["accepted_replies"] == 0
+    assert any("request without an operator channel" in f for f in summary["faults"])
+    assert summary["safe_state"] == "returned and landed"

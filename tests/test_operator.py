@@ -193,24 +193,41 @@ def test_hostile_replies_rejected_valid_one_accepted(
     assert len(warnings) == len(HOSTILE_VARIANTS)
 
 
-def test_password_auth(tmp_path: Path) -> None:
-    if not MosquittoBroker.available() or shutil.which("mosquitto_passwd") is None:
-        pytest.skip("mosquitto_passwd is not installed (Debian package 'mosquitto')")
+def _auth_round_trip(port: int, username: str, password: str) -> None:
+    """A request answered with the right credentials; the wrong ones, or none, refused."""
 
-    async def main(port: int) -> None:
-        good = {"username": "pilot", "password": "hunter2"}
+    async def main() -> None:
+        good = {"username": username, "password": password}
         cfg = OperatorConfig(port=port, mission_id="auth", timeout_s=3.0, **good)
         sim = SimulatedOperatorConfig(port=port, mission_id="auth", **good)
         async with SimulatedOperator(sim, TRUTH.get), OperatorChannel(cfg) as channel:
             assert (await channel.request(view(), 0, 0.0, 7)).visible
-        for creds in ({"username": "pilot", "password": "wrong"}, {}):
-            bad = OperatorConfig(port=port, mission_id="auth", **creds)
+        for creds in ({"username": username, "password": password + "x"}, {}):
+            bad = OperatorConfig(port=port, mission_id="auth", connect_timeout_s=3.0, **creds)
             with pytest.raises(op.OperatorError, match="cannot connect"):
                 async with OperatorChannel(bad):
                     pass
 
+    run(main())
+
+
+def test_password_auth() -> None:
+    if not MosquittoBroker.available() or shutil.which("mosquitto_passwd") is None:
+        pytest.skip("mosquitto_passwd is not installed (Debian package 'mosquitto')")
     with MosquittoBroker(users={"pilot": "hunter2"}) as secured:
-        run(main(secured.port))
+        _auth_round_trip(secured.port, "pilot", "hunter2")
+
+
+@pytest.mark.parametrize("kind", ["embedded", "mosquitto"])
+def test_the_brokers_the_project_starts_require_credentials(kind: str) -> None:
+    available = EmbeddedBroker.available() if kind == "embedded" else MosquittoBroker.available()
+    if not available or (kind == "mosquitto" and shutil.which("mosquitto_passwd") is None):
+        pytest.skip(f"{kind} is not installed")
+    with start_broker(kind) as demo:  # type: ignore[arg-type]
+        assert demo.running and listening_addresses(demo.port)
+        assert demo.credentials is not None
+        _auth_round_trip(demo.port, *demo.credentials)
+    assert not demo.running
 
 
 def make_tls(directory: Path) -> BrokerTLS:
@@ -269,15 +286,6 @@ def test_brokers_bind_loopback_only(broker: Any) -> None:
     assert addresses, f"nothing listens on {broker.port}"
     loopback = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1 and ::1
     assert addresses <= loopback, f"broker listens beyond loopback: {addresses}"
-
-
-def test_start_broker_for_the_demo() -> None:
-    if not (MosquittoBroker.available() or EmbeddedBroker.available()):
-        pytest.skip("no broker installed")
-    kind = "embedded" if EmbeddedBroker.available() else "mosquitto"
-    with start_broker(kind) as demo:
-        assert demo.running and listening_addresses(demo.port)
-    assert not demo.running
 
 
 CHILD = """
