@@ -35,7 +35,6 @@ from scenes.seeds import EPISODE_SEED_STRIDE
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True)
 class PlanItem:
     """Everything that decides one episode apart from the strategy."""

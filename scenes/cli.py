@@ -167,6 +167,3 @@ def run_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(f"--detectors: unknown {unknown or 'none given'}; choose from {DETECTORS}")
     print(json.dumps(bench_trainee(config), indent=2))
     return 0
-
-
-

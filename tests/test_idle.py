@@ -1,6 +1,5 @@
 """The idle rule: back-and-forth moves with nothing tracked, in unit cases and real episodes."""
 
-
 import numpy as np
 import pytest
 
