@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from agent.idle import IdleConfig
+from flight.configs import MissionConfig
 from flight.console_cli import add_broker_login_arguments, operator_login
 from flight.vehicle_args import (
     add_vehicle_arguments,
@@ -25,9 +26,19 @@ from flight.vehicle_args import (
     sitl_endpoints,
     sitl_process_config,
 )
-from orbit.cli_args import host_port
+from orbit.cli_args import add_config_flags, config_error, given_values, host_port, positive_int
 
 log = logging.getLogger(__name__)
+
+MISSION_FLAGS = {
+    "steps": "--steps",
+    "policy": "--policy",
+    "checkpoint": "--checkpoint",
+    "detector": "--detector",
+    "frame_timeout_s": "--frame-timeout",
+}
+"""MissionConfig fields with a flag of their own (the rest come from the vehicle options, the
+operator options, or the run)."""
 
 
 def add_fly_arguments(p: argparse.ArgumentParser) -> None:
@@ -75,9 +86,7 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
         help="serve the operator console on 127.0.0.1:PORT (with --sitl the simulated "
         "operator is then silent: you answer)",
     )
-    p.add_argument("--steps", type=int, default=12, help="agent steps T")
-    p.add_argument("--policy", default="orbit", help="agent|orbit|jumpN|random|histT|uncertainty")
-    p.add_argument("--checkpoint", default=None, help="agent checkpoint")
+    add_config_flags(p, MissionConfig, MISSION_FLAGS, {"steps": positive_int}, MISSION_FLAGS)
     p.add_argument(
         "--stop-when-idle",
         type=int,
@@ -86,19 +95,11 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
         help="end the orbit after N back-and-forth moves in a row with nothing tracked "
         f"(0: fly every step; default {IdleConfig().moves} for --policy agent, 0 for others)",
     )
-    p.add_argument("--detector", default="fast", help="fast|naive|ssd300")
     p.add_argument("--eval-space", type=Path, default=None, help="exploration space for AP")
-    p.add_argument(
-        "--frame-timeout",
-        type=float,
-        default=None,
-        help="seconds a camera may stall before the orbit ends with exit status 5 (default 5)",
-    )
     p.add_argument("--out", type=Path, required=True, help="output directory")
 
 
-def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
-    from flight.mission import MissionConfig
+def mission_config(args: argparse.Namespace, **overrides: Any) -> MissionConfig:
     from flight.operator import OperatorConfig
 
     mission_id = args.mission_id or uuid.uuid4().hex[:12]
@@ -116,18 +117,13 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> Any:
         camera=args.camera,
         subject=args.subject,
         out=args.out,
-        steps=args.steps,
-        policy=args.policy,
-        checkpoint=args.checkpoint,
-        detector=args.detector,
         operator=operator,
         eval_space=args.eval_space,
         mission_id=mission_id,
         idle=None if args.stop_when_idle is None else IdleConfig(moves=args.stop_when_idle),
         **orbit_and_fence(args),
+        **given_values(args, MISSION_FLAGS),
     )
-    if args.frame_timeout is not None:
-        values["frame_timeout_s"] = args.frame_timeout
     values.update(overrides)
     return MissionConfig(**values)
 
@@ -249,21 +245,19 @@ def check_fly_arguments(args: argparse.Namespace, parser: argparse.ArgumentParse
     one line naming the option: the numbers, the policy and its checkpoint (loaded here), the
     detector, the evaluation space and the output directory."""
     from agent.policies import make_policy
-    from flight.mission import MissionConfig
     from orbit.coco import RecordingError, read_space
     from trainee.factory import DETECTORS
 
     check_vehicle_arguments(args, parser)
-    if args.policy == "oracle":
-        parser.error("--policy oracle needs the simulator's future views: not available in flight")
     try:
-        MissionConfig(
-            connect="", camera="", subject=(0.0, 0.0, 0.0), out=args.out, steps=args.steps,
-            frame_timeout_s=5.0 if args.frame_timeout is None else args.frame_timeout,
+        cfg = MissionConfig(
+            connect="", camera="", subject=(0.0, 0.0, 0.0), out=args.out,
+            **given_values(args, MISSION_FLAGS),
         )  # fmt: skip
     except ValueError as exc:
-        field = str(exc).split(" ", 1)[0]
-        parser.error(f"--{field.removesuffix('_s').replace('_', '-')}: {exc}")
+        config_error(parser, exc, MISSION_FLAGS, MISSION_FLAGS)
+    if cfg.policy == "oracle":
+        parser.error("--policy oracle needs the simulator's future views: not available in flight")
     timeout = args.operator_timeout
     if timeout is not None and not (math.isfinite(timeout) and timeout > 0):
         parser.error(f"--operator-timeout must be > 0 seconds, got {timeout}")
@@ -272,8 +266,8 @@ def check_fly_arguments(args: argparse.Namespace, parser: argparse.ArgumentParse
             IdleConfig(moves=args.stop_when_idle)
         except ValueError as exc:
             parser.error(f"--stop-when-idle: {exc}")
-    if args.detector not in DETECTORS:
-        parser.error(f"--detector: unknown {args.detector!r}; choose from {DETECTORS}")
+    if cfg.detector not in DETECTORS:
+        parser.error(f"--detector: unknown {cfg.detector!r}; choose from {DETECTORS}")
     if args.connect is not None and not args.connect.startswith((*CONNECTION_SCHEMES, "serial://")):
         parser.error(
             f"--connect {args.connect!r}: expected a MAVSDK URL such as udpin://0.0.0.0:14540"
@@ -288,9 +282,9 @@ def check_fly_arguments(args: argparse.Namespace, parser: argparse.ArgumentParse
         except RecordingError as exc:
             parser.error(f"--eval-space: {exc}")
     try:
-        make_policy(args.policy, checkpoint=args.checkpoint)  # loads (and checks) the weights
+        make_policy(cfg.policy, checkpoint=cfg.checkpoint)  # loads (and checks) the weights
     except ValueError as exc:  # CheckpointError is one
-        parser.error(f"--policy {args.policy}: {exc}")
+        parser.error(f"--policy {cfg.policy}: {exc}")
 
 
 def _safe_state(args: argparse.Namespace) -> str:

@@ -18,8 +18,7 @@ import math
 import resource
 import signal
 import time
-import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -32,59 +31,17 @@ from agent.steps import ACTION_NAMES, STAY, StepPlan, StepRules
 from flight import recording
 from flight.annotations import AnnotationLog
 from flight.camera import CameraSource, CameraTimeout, Frame, StreamError, camera_source
-from flight.geofence import Geofence, GeoOrbit, check_geofence
-from flight.operator import OperatorChannel, OperatorConfig, OperatorError, OperatorTimeout
+from flight.configs import MissionConfig
+from flight.geofence import GeoOrbit, check_geofence
+from flight.operator import OperatorChannel, OperatorError, OperatorTimeout
 from flight.runtime import Timings, interrupts
-from flight.vehicle_link import LinkConfig, LinkLost, Pose, VehicleLink, heading_error_deg
+from flight.vehicle_link import LinkLost, Pose, VehicleLink, heading_error_deg
 from orbit.coco import read_space
 from orbit.durable import write_json_atomic
-from orbit.geometry import OrbitConfig
 from orbit.space import AGENT_SIZE, ExplorationSpace
 from trainee.detector import DETECTION_THRESHOLD, Detections
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class MissionConfig:
-    """One flight."""
-
-    connect: str
-    """MAVSDK connection URL, e.g. ``udpin://127.0.0.1:14540``."""
-    camera: str
-    """Camera source: an ``http://`` MJPEG stream, an ``rtsp://`` URL, a video file or a USB
-    index (see flight.camera.camera_source)."""
-    subject: tuple[float, float, float]
-    """Orbit centre: latitude, longitude (deg), altitude AMSL (m)."""
-    out: Path
-    """Directory for flight.rrd, annotations/ and summary.json."""
-    orbit: OrbitConfig = field(default_factory=OrbitConfig)
-    steps: int = 12
-    policy: str = "orbit"
-    checkpoint: str | None = None
-    detector: str = "fast"
-    start_view: int = 0
-    operator: OperatorConfig | None = None
-    """None: no operator; requests then count as unanswered."""
-    eval_space: Path | None = None
-    """An exploration space (orbit.coco) of this orbit: gives ground truth and AP to the log."""
-    fence: Geofence = field(default_factory=Geofence)
-    idle: IdleConfig | None = None
-    """When the policy counts as idle (back-and-forth moves with nothing tracked), which ends
-    the orbit early: the drone returns and lands instead of spending battery on moves that
-    train nothing. None: ``IdleConfig()`` for the learned agent, whose end-of-episode pattern
-    this is, and never for other policies (the random baseline goes back and forth by chance
-    and asks again afterwards). ``IdleConfig(moves=0)`` flies every step."""
-    link: LinkConfig = field(default_factory=LinkConfig)
-    frame_timeout_s: float = 5.0
-    """Seconds the camera may stall (no new frame) before the orbit ends: the grace period."""
-    mission_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
-
-    def __post_init__(self) -> None:
-        if self.steps < 1:
-            raise ValueError(f"steps must be >= 1, got {self.steps}")
-        if not (math.isfinite(self.frame_timeout_s) and self.frame_timeout_s > 0):
-            raise ValueError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
 
 
 ABANDONED = "left to the vehicle's failsafe: the runner was forced to exit during the return"

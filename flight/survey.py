@@ -26,8 +26,7 @@ import contextlib
 import logging
 import math
 import time
-import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -36,11 +35,11 @@ import cv2
 import numpy as np
 
 from flight.camera import CameraSource, Frame, camera_source
-from flight.geofence import Geofence, GeoOrbit, Waypoint, check_geofence
-from flight.vehicle_link import LinkConfig, Pose, VehicleLink, heading_error_deg
+from flight.configs import SurveyConfig
+from flight.geofence import GeoOrbit, Waypoint, check_geofence
+from flight.vehicle_link import Pose, VehicleLink, heading_error_deg
 from orbit.coco import ANNOTATIONS, write_space
 from orbit.durable import write_json_atomic
-from orbit.geometry import OrbitConfig
 from orbit.space import ExplorationSpace
 
 log = logging.getLogger(__name__)
@@ -51,41 +50,6 @@ PARTIAL = "partial"
 
 class SurveyError(RuntimeError):
     """The survey cannot produce a usable recording (e.g. the camera changed resolution)."""
-
-
-@dataclass(frozen=True)
-class SurveyConfig:
-    """One survey flight."""
-
-    connect: str
-    """MAVSDK connection URL of the vehicle, e.g. ``udpin://0.0.0.0:14540``."""
-    camera: str
-    """Camera source: an ``http://`` MJPEG stream, else anything ``cv2.VideoCapture`` opens
-    (``rtsp://`` URL, video file, or a USB index given as digits)."""
-    subject: tuple[float, float, float]
-    """Orbit centre: latitude, longitude (deg), altitude AMSL (m)."""
-    out: Path
-    """Scene directory to create: annotations.json, images/, survey.json. Must not hold a
-    survey already (its operator answers would be lost)."""
-    orbit: OrbitConfig = field(default_factory=OrbitConfig)
-    """Views, elevation theta and standoff d (defaults: the paper's 30 views, 30 deg, 60 m)."""
-    fence: Geofence = field(default_factory=Geofence)
-    """Every orbit point must lie inside it, checked against home before arming."""
-    link: LinkConfig = field(default_factory=LinkConfig)
-    """Timeouts and arrival tolerances of the vehicle link."""
-    settle_s: float = 1.0
-    """Wall seconds to wait after arrival and the gimbal command before taking the frame, so
-    that the vehicle has stopped swaying and the gimbal reached its pitch (no motion blur)."""
-    frame_timeout_s: float = 5.0
-    """Wall seconds to wait for a frame newer than the settle; also the pre-flight check."""
-    survey_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
-    """Names this recording in its metadata (a scene may be surveyed more than once)."""
-
-    def __post_init__(self) -> None:
-        if not self.settle_s >= 0.0:
-            raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
-        if not self.frame_timeout_s > 0.0:
-            raise ValueError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
 
 
 def _now_utc() -> str:

@@ -14,6 +14,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from flight.configs import SurveyConfig
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
@@ -21,8 +22,12 @@ from flight.vehicle_args import (
     sitl_endpoints,
     sitl_process_config,
 )
+from orbit.cli_args import add_config_flags, config_error, given_values
 
 log = logging.getLogger(__name__)
+
+SURVEY_FLAGS = {"settle_s": "--settle", "frame_timeout_s": "--frame-timeout"}
+"""SurveyConfig fields with a flag of their own (the rest are the shared vehicle options)."""
 
 
 def add_survey_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,23 +39,19 @@ def add_survey_arguments(p: argparse.ArgumentParser) -> None:
         "failed; 5: the camera failed (the vehicle is brought home first)."
     )
     add_vehicle_arguments(p, "survey")
-    p.add_argument("--settle", type=float, default=1.0, help="seconds to settle at each view")
-    p.add_argument("--frame-timeout", type=float, default=5.0, help="seconds to wait per frame")
+    add_config_flags(p, SurveyConfig, SURVEY_FLAGS, flags=SURVEY_FLAGS)
     p.add_argument("--out", type=Path, required=True, help="scene directory to create")
 
 
-def survey_config(args: argparse.Namespace, **overrides: Any) -> Any:
+def survey_config(args: argparse.Namespace, **overrides: Any) -> SurveyConfig:
     """The survey the arguments describe (raises ValueError naming a bad field)."""
-    from flight.survey import SurveyConfig
-
     values = dict(
         connect=args.connect,
         camera=args.camera,
         subject=args.subject,
         out=args.out,
-        settle_s=args.settle,
-        frame_timeout_s=args.frame_timeout,
         **orbit_and_fence(args),
+        **given_values(args, SURVEY_FLAGS),
     )
     values.update(overrides)
     return SurveyConfig(**values)
@@ -89,12 +90,16 @@ def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         missing = [n for n in ("connect", "subject", "camera") if n not in given]
         parser.error(f"without --sitl, --{' and --'.join(missing)} required")
     check_vehicle_arguments(args, parser)
-    for flag, value, ok, rule in (
-        ("--settle", args.settle, args.settle >= 0, ">= 0"),
-        ("--frame-timeout", args.frame_timeout, args.frame_timeout > 0, "> 0"),
-    ):
-        if not ok:
-            parser.error(f"{flag} must be {rule}, got {value:g}")
+    try:
+        SurveyConfig(
+            connect="",
+            camera="",
+            subject=(0, 0, 0),
+            out=args.out,
+            **given_values(args, SURVEY_FLAGS),
+        )
+    except ValueError as exc:
+        config_error(parser, exc, SURVEY_FLAGS, SURVEY_FLAGS)
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a directory")
     if (args.out / ANNOTATIONS).exists():

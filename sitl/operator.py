@@ -46,9 +46,15 @@ HOSTILE_VARIANTS = (
     "negative_size",
     "missing_box",
     "box_when_invisible",
+    "deep_nesting",
+    "long_number",
+    "huge_number",
+    "bad_operator",
     "duplicate",
 )
-"""Malformed replies a hostile operator sends; all but ``duplicate`` go before the real reply."""
+"""Malformed replies a hostile operator sends; all but ``duplicate`` go before the real reply.
+``deep_nesting``, ``long_number`` and ``huge_number`` are the payloads that once raised
+RecursionError, ValueError and OverflowError inside the parser and silenced the channel."""
 
 
 @dataclass(frozen=True)
@@ -258,6 +264,7 @@ def hostile_payload(variant: str, req: dict[str, Any]) -> bytes:
         "negative_size": {**good, "box": [box[2], box[1], box[0], box[3]]},
         "missing_box": good,
         "box_when_invisible": {**good, "visible": False, "box": box},
+        "bad_operator": {**good, "box": box, "operator": "a\x00b" + "x" * 100},
         "duplicate": {**good, "box": box},
     }
     if variant == "bad_json":
@@ -266,6 +273,12 @@ def hostile_payload(variant: str, req: dict[str, Any]) -> bytes:
         return json.dumps([rid, True, box]).encode()
     if variant == "nan":  # json.dumps writes the non-standard literal NaN
         return json.dumps({**good, "box": [float("nan"), box[1], box[2], box[3]]}).encode()
+    if variant == "deep_nesting":  # within the size cap, far past the depth cap
+        return json.dumps({**good, "box": None})[:-6].encode() + b"[" * 1500 + b"]" * 1500 + b"}"
+    if variant == "long_number":  # past Python's 4,300-digit int limit once the size allowed it
+        return json.dumps({**good, "box": box[:3]})[:-2].encode() + b", " + b"9" * 3000 + b"]}"
+    if variant == "huge_number":  # 10**400: an int too large for a float
+        return json.dumps({**good, "box": [*box[:3], 10**400]}).encode()
     if variant == "infinite":
         return json.dumps({**good, "box": box[:3]})[:-2].encode() + b", 1e999]}"
     return json.dumps(docs[variant]).encode()

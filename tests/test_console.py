@@ -265,6 +265,41 @@ def test_a_page_hears_its_own_answer_as_answered_not_withdrawn(drone: Any) -> No
     assert about == ["answered"]
 
 
+HOSTILE_MESSAGES = (
+    b"[" * 100_000 + b"]" * 100_000,  # 200 kB of nesting: RecursionError once
+    b'{"request_id": "x", "width": ' + b"9" * 5000 + b', "height": 1}',  # past int's limit
+    b'{"request_id": "x", "width": 1e400, "height": 1, "image_jpeg_b64": ""}',
+    b'{"request_id": ["not", "text"], "image_jpeg_b64": 5}',
+    bytes(range(256)),
+)
+
+
+def test_hostile_broker_messages_leave_the_console_serving(drone: Any) -> None:
+    """Whatever arrives on the request, status or reply topic, the console keeps bridging:
+    a real request sent afterwards still reaches a page."""
+    import aiomqtt
+    from websockets.sync.client import connect
+
+    channel, console, bg = drone
+    op = console.config.operator
+
+    async def publish_all() -> None:
+        async with aiomqtt.Client(op.host, op.port, timeout=5) as client:
+            for topic in (op.request_topic, op.status_topic, op.reply_topic):
+                for payload in HOSTILE_MESSAGES:
+                    await client.publish(topic, payload, qos=1, timeout=5)
+
+    bg.submit(publish_all()).result(20)
+    asked = bg.submit(channel.request(view(96, 64), 12, 144.0, 120))
+    with connect(console.url.replace("http", "ws") + "ws", open_timeout=5) as ws:
+        kinds: list[str] = []
+        while "request" not in kinds:
+            kinds.append(json.loads(ws.recv(timeout=10))["type"])
+        rid = console.pending[-1]
+        ws.send(json.dumps({"version": 1, "request_id": rid, "visible": False, "box": None}))
+        assert asked.result(10).visible is False
+
+
 def test_a_half_open_connection_leaves_no_traceback(
     drone: Any, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -8,15 +8,19 @@ embedded broker (amqtt), the silent-operator flight a mosquitto subprocess.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import signal
+import socket
 import subprocess
 import threading
 import time
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import pytest
 import rerun as rr
@@ -395,7 +399,9 @@ def _processes_naming(path: Path) -> list[int]:
 @pytest.mark.slow
 def test_hostile_replies_are_rejected_never_trained_on(tmp_path: Path) -> None:
     out = tmp_path / "hostile"
-    bad = "bad_json,nan,outside,unknown_id,negative_size,duplicate"
+    # Sent before the real reply: the channel must survive each and still take the answer.
+    bad = "bad_json,nan,outside,unknown_id,negative_size,deep_nesting,long_number,huge_number"
+    bad += ",duplicate"
     args = _args(
         out,
         "--steps",
@@ -410,7 +416,7 @@ def test_hostile_replies_are_rejected_never_trained_on(tmp_path: Path) -> None:
     summary = fly_sitl(args, "embedded")
     assert summary["requests"] == summary["interactions"] == 1
     assert summary["accepted_replies"] == 1 and len(_answers(out)) == 1
-    assert len(summary["rejected_replies"]) >= 5
+    assert len(summary["rejected_replies"]) >= 8
     assert summary["safe_state"] == "returned and landed"
 
 
@@ -501,3 +507,71 @@ def test_without_an_operator_channel_fly_says_so_and_flies(
     assert summary["requests"] >= 1 and summary["accepted_replies"] == 0
     assert any("request without an operator channel" in f for f in summary["faults"])
     assert summary["safe_state"] == "returned and landed"
+
+
+class StallingRelay:
+    """A TCP relay in front of the simulator's camera that stops passing bytes on demand and
+    keeps the connection open: a camera that stalls, not one that hangs up."""
+
+    def __init__(self, upstream: str) -> None:
+        parts = urlsplit(upstream)
+        self.upstream = (parts.hostname or "127.0.0.1", parts.port or 80)
+        self.stalled = threading.Event()
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.url = upstream.replace(parts.netloc, f"127.0.0.1:{self.server.getsockname()[1]}")
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                client, _ = self.server.accept()
+                threading.Thread(target=self._relay, args=(client,), daemon=True).start()
+
+    def _relay(self, client: socket.socket) -> None:
+        with client, socket.create_connection(self.upstream, timeout=5) as up:
+            client.settimeout(5)
+            up.sendall(client.recv(65536))  # the HTTP request
+            with contextlib.suppress(OSError):
+                while not self.stalled.is_set():
+                    data = up.recv(65536)
+                    if not data:
+                        return
+                    client.sendall(data)
+            self.stalled.wait()
+            time.sleep(30)  # silent, open: the runner's frame timeout must notice
+
+    def close(self) -> None:
+        self.server.close()
+
+
+@pytest.mark.slow
+def test_a_camera_that_stalls_mid_orbit_ends_it_with_status_5_and_lands(
+    tmp_path: Path, start_sitl: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Frames stop mid-orbit (the link stays up): after --frame-timeout of grace the orbit
+    ends with the camera's exit status, the vehicle comes home, and the summary says why."""
+    sitl = start_sitl(seed=3, clock_rate=8.0)
+    info = sitl.info
+    relay = StallingRelay(info["camera"])
+    out = tmp_path / "stalled"
+    flags = ["--connect", info["mavlink"], "--subject", ",".join(map(str, info["subject"]))]
+    flags += ["--camera", relay.url, "--steps", "30", "--policy", "orbit", "--frame-timeout", "1.5"]
+    try:
+        with caplog.at_level("INFO"), ThreadPoolExecutor(1) as pool:
+            flight = pool.submit(main, ["fly", *flags, "--out", str(out)])
+            deadline = time.monotonic() + 60  # a bound, not a timing
+            while "orbit begins" not in caplog.text and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(2.0)  # a few steps into the orbit
+            relay.stalled.set()
+            assert flight.result(timeout=90) == 5
+    finally:
+        relay.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert 1 <= summary["steps"] < 30
+    assert any("CameraTimeout" in f or "camera" in f for f in summary["faults"])
+    assert summary["safe_state"] == "returned and landed"
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    assert "Traceback" not in caplog.text
+    steps = _steps_per_entity(out / "flight.rrd")  # closed and readable
+    assert steps["/camera/image"] == list(range(summary["steps"]))

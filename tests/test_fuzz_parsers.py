@@ -1,5 +1,6 @@
 """Property-based fuzzing of everything that decodes a peer's bytes or a scene file: the reply
-parser and the drone's reply handler, the console's MQTT handler, and the scene reader.
+parser and the drone's reply handler, the console's MQTT and WebSocket handlers, and the scene
+reader.
 
 Each may refuse an input only with its own error, never crash, and never accept an invalid
 reply. CI runs a few hundred cases per parser; ``CURIOSITY_FUZZ_EXAMPLES=10000 pytest -s
@@ -139,6 +140,36 @@ def test_console_mqtt_handler_never_raises(kind: str, payload: bytes) -> None:
     seen["console messages"] += 1
 
 
+class _Page:
+    """The console's side of one browser page: what the handler sends it."""
+
+    def __init__(self) -> None:
+        self.sent: list[dict] = []
+
+    async def send(self, text: str) -> None:
+        self.sent.append(json.loads(text))
+
+
+@FUZZ
+@given(payloads | replies.map(_dumps) | valid_replies.map(_dumps))
+def test_console_websocket_handler_never_raises(payload: bytes) -> None:
+    """A page's answer with a request waiting for it: refused with a reason or sent; never an
+    exception (which would close the page's socket with 1011)."""
+    import asyncio
+
+    from flight.console import Console, ConsoleConfig, _Waiting
+
+    console = Console(ConsoleConfig())
+    request = {"request_id": RID, "width": 128, "height": 96, "image_jpeg_b64": ""}
+    console._waiting[RID] = _Waiting(request, None)
+    page = _Page()
+    asyncio.run(console._answer(page, payload))  # type: ignore[arg-type]
+    (told,) = page.sent  # no broker here: every answer, good or bad, is refused with why
+    assert told["type"] == "refused" and told["reason"]
+    assert console.pending == [RID]  # still waiting: nothing was sent
+    seen["console answers refused"] += 1
+
+
 @FUZZ
 @given(json_values | replies | st.binary(max_size=3000))
 def test_scene_reader_refuses_only_with_recording_error(content: object) -> None:
@@ -220,4 +251,4 @@ def test_scene_documents_of_the_wrong_types_are_named(
 
 def teardown_module() -> None:
     if seen:
-        print(f"\nfuzz ({EXAMPLES} examples per test): {dict(seen)}; 0 crashes, 0 invalid accepted")
+        print(f"\nfuzz ({EXAMPLES} examples per test), inputs handled: {dict(seen)}")

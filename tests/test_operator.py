@@ -162,6 +162,10 @@ EXPECTED = {
     "negative_size": (op.REJECT_BOX, "non-positive size"),
     "missing_box": (op.REJECT_BOX, "no box"),
     "box_when_invisible": (op.REJECT_BOX, "visible is false"),
+    "deep_nesting": (op.REJECT_JSON, "nested too deep"),
+    "long_number": (op.REJECT_JSON, "3000 digits"),
+    "huge_number": (op.REJECT_JSON, "401 digits"),
+    "bad_operator": (op.REJECT_FIELD, "operator"),
     "duplicate": (op.REJECT_DUPLICATE, ""),
 }
 

@@ -139,7 +139,7 @@ def test_dead_camera_or_fence_refuses_before_arming(
     [
         (["--sitl", "--standoff", "0"], "--standoff: OrbitConfig.distance_m must be > 0"),
         (["--sitl", "--elevation", "90"], "--elevation: OrbitConfig.elevation_deg must be in"),
-        (["--sitl", "--settle", "-1"], "--settle must be >= 0"),
+        (["--sitl", "--settle", "-1"], "--settle: settle_s must be >= 0"),
         (["--subject", "1,2"], "--subject: expected LAT,LON,ALT_AMSL"),
         (["--connect", "udpin://0.0.0.0:14540"], "--subject and --camera required"),
         (["--sitl", "--camera", "http://x/s.mjpg"], "--sitl starts its own vehicle and camera"),
