@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from flight.operator import OperatorAnswer
-from orbit.coco import CATEGORY, coco_annotation
+from orbit.coco import coco_of_boxes
 from orbit.durable import append_line, write_atomic
 from orbit.jpeg import encode_image
 from trainee.boxes import validate_box, xywh_to_xyxy
@@ -111,7 +111,7 @@ class AnnotationLog:
 
     def coco_document(self) -> dict[str, Any]:
         """COCO of all entries: one image per answer, a "subject" box for each visible one."""
-        images, annotations = [], []
+        images, boxes = [], []
         for k, entry in enumerate(self.entries):
             images.append(
                 {
@@ -127,14 +127,8 @@ class AnnotationLog:
                 }
             )
             if entry["visible"]:
-                box = np.asarray(entry["box"])
-                annotations.append(coco_annotation(len(annotations) + 1, k + 1, box))
-        return {
-            "info": {"description": "Curiosity operator annotations", **self.info},
-            "images": images,
-            "annotations": annotations,
-            "categories": [CATEGORY],
-        }
+                boxes.append((k + 1, np.asarray(entry["box"])))
+        return coco_of_boxes("Curiosity operator annotations", self.info, images, boxes)
 
     def _write_coco(self) -> None:
         data = json.dumps(self.coco_document(), indent=1, allow_nan=False).encode()

@@ -76,7 +76,7 @@ def coco_document(
     height, width = space.image_size
     if extras is not None and len(extras) != space.n_views:
         raise ValueError(f"extras: {len(extras)} entries for {space.n_views} views")
-    images, annotations = [], []
+    images, boxes = [], []
     for i in range(space.n_views):
         vis = float(space.visible_fraction[i])
         images.append(
@@ -96,9 +96,21 @@ def coco_document(
         images[-1].update(extra)
         box = space.box(i)
         if box is not None:
-            annotations.append(coco_annotation(len(annotations) + 1, i + 1, box))
+            boxes.append((i + 1, box))
+    return coco_of_boxes("Curiosity exploration space", space.metadata, images, boxes)
+
+
+def coco_of_boxes(
+    description: str,
+    info: dict[str, Any],
+    images: list[dict[str, Any]],
+    boxes: list[tuple[int, Any]],
+) -> dict[str, Any]:
+    """A COCO document of the one "subject" category: ``boxes`` are (image id, xyxy box) pairs,
+    numbered as annotations in their order. Scenes and the operator's annotations share it."""
+    annotations = [coco_annotation(k + 1, image_id, box) for k, (image_id, box) in enumerate(boxes)]
     return {
-        "info": {"description": "Curiosity exploration space", **space.metadata},
+        "info": {"description": description, **info},
         "images": images,
         "annotations": annotations,
         "categories": [CATEGORY],
