@@ -22,7 +22,7 @@ from flight.console_cli import add_broker_login_arguments, operator_login
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
-    orbit_and_fence,
+    orbit_fence_mount,
     sitl_endpoints,
     sitl_process_config,
 )
@@ -121,7 +121,7 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> MissionConfig:
         eval_space=args.eval_space,
         mission_id=mission_id,
         idle=None if args.stop_when_idle is None else IdleConfig(moves=args.stop_when_idle),
-        **orbit_and_fence(args),
+        **orbit_fence_mount(args),
         **given_values(args, MISSION_FLAGS),
     )
     values.update(overrides)
@@ -195,7 +195,7 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from flight.camera import CameraTimeout, StreamError
     from flight.geofence import GeofenceError
     from flight.operator import OperatorError
-    from flight.vehicle_link import LinkError
+    from flight.vehicle_link import LinkError, MountError
 
     check_fly_arguments(args, parser)
     if not args.sitl:
@@ -214,7 +214,7 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             config = mission_config(args)
             with serving_console(args, *(args.mqtt or ("", 0))):
                 summary = fly(config)
-    except GeofenceError as exc:
+    except (GeofenceError, MountError) as exc:  # refused before arming
         log.error("%s", exc)
         print(f"refused: {exc}")
         return 3

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 from agent.idle import IdleConfig
 from flight.geofence import Geofence
-from flight.vehicle_link import LinkConfig
+from flight.vehicle_link import LinkConfig, MountConfig
 from orbit.geometry import OrbitConfig
 
 if TYPE_CHECKING:
@@ -57,6 +57,8 @@ class MissionConfig:
     and asks again afterwards). ``IdleConfig(moves=0)`` flies every step."""
     link: LinkConfig = field(default_factory=LinkConfig)
     """Timeouts and arrival tolerances of the vehicle link."""
+    mount: MountConfig = field(default_factory=MountConfig)
+    """How the camera is pointed: a gimbal found and driven, or a fixed camera."""
     frame_timeout_s: float = 5.0
     """Seconds the camera may stall (no new frame) before the orbit ends: the grace period."""
     mission_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
@@ -66,6 +68,7 @@ class MissionConfig:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         if not (math.isfinite(self.frame_timeout_s) and self.frame_timeout_s > 0):
             raise ValueError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
+        self.mount.check(self.orbit.gimbal_pitch_deg)
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,8 @@ class SurveyConfig:
     """Every orbit point must lie inside it, checked against home before arming."""
     link: LinkConfig = field(default_factory=LinkConfig)
     """Timeouts and arrival tolerances of the vehicle link."""
+    mount: MountConfig = field(default_factory=MountConfig)
+    """How the camera is pointed: a gimbal found and driven, or a fixed camera."""
     settle_s: float = 1.0
     """Wall seconds to wait after arrival and the gimbal command before taking the frame, so
     that the vehicle has stopped swaying and the gimbal reached its pitch (no motion blur)."""
@@ -101,3 +106,4 @@ class SurveyConfig:
             raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
         if not (math.isfinite(self.frame_timeout_s) and self.frame_timeout_s > 0.0):
             raise ValueError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
+        self.mount.check(self.orbit.gimbal_pitch_deg)

@@ -101,6 +101,7 @@ class Mission:
         self.ap: float | None = None
         self.ap_history: list[float] = []
         self.safe_state = "not flown"
+        self.camera_mount: str | None = None  # how the camera is pointed, once known
         self.interrupted = False
         self.signals: list[str] = []
         """The signals received, in order (the first ends the orbit; see :meth:`run`)."""
@@ -282,6 +283,9 @@ class Mission:
         cfg = self.config
         home = await link.wait_healthy()
         check_geofence(self.geo, home, cfg.fence)
+        self.camera_mount = await link.prepare_camera(cfg.mount)
+        log.info("camera: %s", self.camera_mount)
+        recording.log_event(self.rec, 0, f"camera: {self.camera_mount}")
         async with camera_source(cfg.camera) as cam:
             first = await cam.frame(timeout=cfg.frame_timeout_s)  # pre-flight: it streams
             log.info("camera %s streams %dx%d", cfg.camera, *first.image.shape[1::-1])
@@ -433,6 +437,7 @@ class Mission:
             "timings": self.timings.summary(),
             "faults": self.faults,
             "safe_state": self.safe_state,
+            "camera_mount": self.camera_mount,
             "signals": self.signals,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "final": self.final,

@@ -45,6 +45,9 @@ class SitlProcessConfig:
     """The mission's secret the simulated operator signs with (passed in its environment)."""
     mqtt_credentials: tuple[str, str] | None = field(default=None, repr=False)
     """Username and password on the broker (passed in the environment, like the secret)."""
+    fixed_camera_pitch_deg: float | None = None
+    """None: the simulated camera is on a gimbal; a number: no gimbal, the camera fixed at this
+    pitch (what ``--camera-pitch`` flies)."""
     log_path: Path | None = None
     """The simulator's stderr (its log); None: discarded."""
     start_timeout_s: float = 90.0
@@ -101,6 +104,8 @@ def _command(cfg: SitlProcessConfig) -> list[str]:
         cmd.append("--operator-silent")
     if cfg.operator_hostile:
         cmd += ["--operator-hostile", ",".join(cfg.operator_hostile)]
+    if cfg.fixed_camera_pitch_deg is not None:
+        cmd += ["--fixed-camera-pitch", str(cfg.fixed_camera_pitch_deg)]
     return cmd
 
 

@@ -67,6 +67,7 @@ class _Survey:
         """Per view: frame id, measured pose and its errors (also the COCO image extras)."""
         self.faults: list[str] = []
         self.safe_state = "not flown"
+        self.camera_mount: str | None = None  # how the camera is pointed, once known
         self.final: dict[str, Any] | None = None
         self.home: tuple[float, float, float] | None = None
         self.started = _now_utc()
@@ -184,6 +185,8 @@ class _Survey:
         cfg = self.config
         self.home = await link.wait_healthy()
         check_geofence(self.geo, self.home, cfg.fence)
+        self.camera_mount = await link.prepare_camera(cfg.mount)
+        log.info("camera: %s", self.camera_mount)
         async with camera_source(cfg.camera) as cam:
             first = await cam.frame(timeout=cfg.frame_timeout_s)  # pre-flight: it streams
             log.info("camera %s streams %dx%d", cfg.camera, *first.image.shape[1::-1])
@@ -223,6 +226,7 @@ class _Survey:
             "per_view": self.views,
             "faults": self.faults,
             "safe_state": self.safe_state,
+            "camera_mount": self.camera_mount,
             "final": self.final,
         }
 

@@ -18,7 +18,7 @@ from flight.configs import SurveyConfig
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
-    orbit_and_fence,
+    orbit_fence_mount,
     sitl_endpoints,
     sitl_process_config,
 )
@@ -35,7 +35,8 @@ def add_survey_arguments(p: argparse.ArgumentParser) -> None:
         "Fly the 30 orbit points once, take one settled camera frame at each and write DIR as "
         "a scene directory (COCO, every view waiting for the operator's answer) plus "
         "DIR/survey.json. With --sitl, starts the simulator and surveys it (its rendered truth "
-        "lands in DIR/sitl_truth). Exit status 3: refused by the geofence; 4: the vehicle link "
+        "lands in DIR/sitl_truth). Exit status 3: refused before arming (the geofence, or no "
+        "gimbal and no --camera-pitch); 4: the vehicle link "
         "failed; 5: the camera failed (the vehicle is brought home first)."
     )
     add_vehicle_arguments(p, "survey")
@@ -50,7 +51,7 @@ def survey_config(args: argparse.Namespace, **overrides: Any) -> SurveyConfig:
         camera=args.camera,
         subject=args.subject,
         out=args.out,
-        **orbit_and_fence(args),
+        **orbit_fence_mount(args),
         **given_values(args, SURVEY_FLAGS),
     )
     values.update(overrides)
@@ -80,7 +81,7 @@ def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     from flight.camera import CameraTimeout, StreamError
     from flight.geofence import GeofenceError
     from flight.survey import SurveyError, survey
-    from flight.vehicle_link import LinkError
+    from flight.vehicle_link import LinkError, MountError
     from orbit.coco import ANNOTATIONS
 
     given = [n for n in ("connect", "subject", "camera") if getattr(args, n) is not None]
@@ -106,7 +107,7 @@ def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         parser.error(f"--out {args.out} holds a survey already: choose another directory")
     try:
         result = survey_sitl(args) if args.sitl else asyncio.run(survey(survey_config(args)))
-    except GeofenceError as exc:
+    except (GeofenceError, MountError) as exc:  # refused before arming
         print(f"refused: {exc}")
         return 3
     except (CameraTimeout, StreamError, SurveyError) as exc:

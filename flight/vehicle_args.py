@@ -8,6 +8,7 @@ from typing import Any
 
 from flight.geofence import Geofence
 from flight.sitl_process import SitlProcessConfig
+from flight.vehicle_link import MountConfig
 from orbit.cli_args import add_config_flags, config_error, given_values, non_negative_int
 from orbit.geometry import OrbitConfig
 
@@ -17,6 +18,8 @@ ORBIT_FLAGS = {"distance_m": "--standoff", "elevation_deg": "--elevation"}
 """OrbitConfig fields, by the flags that set them."""
 FENCE_FLAGS = {"max_radius_m": "--max-radius", "max_altitude_m": "--max-altitude"}
 """Geofence fields, by the flags that set them."""
+MOUNT_FLAGS = {"fixed_pitch_deg": "--camera-pitch"}
+"""MountConfig fields, by the flags that set them."""
 
 
 def subject(text: str) -> tuple[float, float, float]:
@@ -39,6 +42,7 @@ def add_vehicle_arguments(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--camera", help="MJPEG URL (http://), RTSP URL, video file or USB index")
     add_config_flags(p, OrbitConfig, ORBIT_FLAGS, flags=ORBIT_FLAGS)
     add_config_flags(p, Geofence, FENCE_FLAGS, flags=FENCE_FLAGS)
+    add_config_flags(p, MountConfig, MOUNT_FLAGS, flags=MOUNT_FLAGS)
 
 
 def sitl_endpoints(info: dict) -> dict[str, Any]:
@@ -47,17 +51,23 @@ def sitl_endpoints(info: dict) -> dict[str, Any]:
     return {"connect": info["mavlink"], "camera": info["camera"], "subject": tuple(info["subject"])}
 
 
-def orbit_and_fence(args: argparse.Namespace) -> dict[str, Any]:
-    """The orbit (--standoff, --elevation) and geofence (--max-radius, --max-altitude)."""
+def orbit_fence_mount(args: argparse.Namespace) -> dict[str, Any]:
+    """The orbit (--standoff, --elevation), the geofence (--max-radius, --max-altitude) and the
+    camera mount (--camera-pitch)."""
     return {
         "orbit": OrbitConfig(**given_values(args, ORBIT_FLAGS)),
         "fence": Geofence(**given_values(args, FENCE_FLAGS)),
+        "mount": MountConfig(**given_values(args, MOUNT_FLAGS)),
     }
 
 
 def sitl_process_config(args: argparse.Namespace, **values: Any) -> SitlProcessConfig:
-    """The simulator to start (--seed, --clock-rate), with ``values`` for the other fields."""
-    return SitlProcessConfig(**given_values(args, SITL_FLAGS), **values)
+    """The simulator to start (--seed, --clock-rate), with ``values`` for the other fields; a
+    --camera-pitch flight gets a simulated vehicle whose camera is fixed at that pitch."""
+    fixed = getattr(args, "fixed_pitch_deg", None)
+    return SitlProcessConfig(
+        **given_values(args, SITL_FLAGS), fixed_camera_pitch_deg=fixed, **values
+    )
 
 
 def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
@@ -65,9 +75,15 @@ def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentP
     for names, flags, build in (
         (ORBIT_FLAGS, ORBIT_FLAGS, OrbitConfig),
         (FENCE_FLAGS, FENCE_FLAGS, Geofence),
+        (MOUNT_FLAGS, MOUNT_FLAGS, MountConfig),
         (SITL_FLAGS, None, SitlProcessConfig),
     ):
         try:
             build(**given_values(args, names))
         except ValueError as exc:
             config_error(parser, exc, names, flags)
+    try:  # a fixed camera must look where the orbit does
+        configs = orbit_fence_mount(args)
+        configs["mount"].check(configs["orbit"].gimbal_pitch_deg)
+    except ValueError as exc:
+        config_error(parser, exc, MOUNT_FLAGS, MOUNT_FLAGS)

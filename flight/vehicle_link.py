@@ -20,7 +20,13 @@ from typing import Any, TypeVar
 import pymap3d
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
-from mavsdk.asyncio.plugins.gimbal import ControlMode, GimbalAsync, GimbalMode, SendMode
+from mavsdk.asyncio.plugins.gimbal import (
+    ControlMode,
+    GimbalAsync,
+    GimbalError,
+    GimbalMode,
+    SendMode,
+)
 from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
 
 from flight.geofence import Waypoint
@@ -60,6 +66,42 @@ class LinkConfig:
     takeoff_altitude_m: float = 10.0
     close_timeout_s: float = 10.0
     """On close, how long to wait for MAVSDK calls still running in their threads."""
+    gimbal_probe_s: float = 3.0
+    """How long to wait for a gimbal manager to announce itself before arming."""
+
+
+class MountError(RuntimeError):
+    """The camera cannot be pointed at the orbit's line of sight: refused before arming."""
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """How the camera is pointed: by a gimbal the runner drives, or fixed to the airframe."""
+
+    fixed_pitch_deg: float | None = None
+    """A fixed camera's pitch in degrees, negative down (no gimbal, or one the runner may not
+    drive); none: find the autopilot's gimbal manager, take control and drive it."""
+    tolerance_deg: float = 5.0
+    """How far a fixed camera's pitch may be from the orbit's line of sight (-elevation)."""
+
+    def __post_init__(self) -> None:
+        pitch = self.fixed_pitch_deg
+        if pitch is not None and not (math.isfinite(pitch) and -90.0 <= pitch <= 90.0):
+            raise ValueError(f"fixed_pitch_deg must be in [-90, 90], got {pitch}")
+        if not (math.isfinite(self.tolerance_deg) and self.tolerance_deg >= 0.0):
+            raise ValueError(f"tolerance_deg must be >= 0, got {self.tolerance_deg}")
+
+    def check(self, line_of_sight_deg: float) -> None:
+        """Refuse a fixed camera that would not look along the orbit's line of sight (the
+        gimbal pitch the orbit wants; yaw alone cannot make up a difference in pitch)."""
+        pitch = self.fixed_pitch_deg
+        if pitch is not None and abs(pitch - line_of_sight_deg) > self.tolerance_deg:
+            raise ValueError(
+                f"fixed_pitch_deg {pitch:g}: the orbit looks at its subject {line_of_sight_deg:g}"
+                f" deg from the horizon, and a camera fixed at {pitch:g} deg would miss it by"
+                f" {abs(pitch - line_of_sight_deg):g} deg (at most {self.tolerance_deg:g});"
+                f" fly the orbit at --elevation {-pitch:g}, or on a gimbal"
+            )
 
 
 @dataclass(frozen=True)
@@ -106,6 +148,7 @@ class VehicleLink:
         self.action: Any = None
         self.gimbal: Any = None
         self._gimbal_id: int | None = None
+        self._fixed_camera = False
         self.pose: Pose | None = None
         self.armed = False
         self.landed: Any = None
@@ -286,17 +329,44 @@ class VehicleLink:
         await self._until(arrived, cfg.goto_timeout_s, f"arrival at view {wp.view}")
         return self.fresh_pose()
 
-    async def set_gimbal_pitch(self, pitch_deg: float) -> None:
+    async def prepare_camera(self, mount: MountConfig) -> str:
+        """Before arming: decide how the camera will be pointed, and say how (for the summary
+        and the recording). A fixed camera is pointed with yaw alone; otherwise the gimbal
+        manager must announce itself within ``gimbal_probe_s`` and grant the runner control
+        (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: PX4 denies angles from a sender without it).
+        Raises :class:`MountError` when neither works."""
         cfg = self.config
-        if self._gimbal_id is None:
+        if mount.fixed_pitch_deg is not None:
+            self._fixed_camera = True
+            return f"fixed camera at {mount.fixed_pitch_deg:g} deg, pointed with yaw alone"
+        try:
             found = await first(
                 self.gimbal.subscribe_gimbal_list(),
                 lambda g: len(g.gimbals) > 0,
-                cfg.command_timeout_s,
+                cfg.gimbal_probe_s,
             )
-            self._gimbal_id = found.gimbals[0].gimbal_id
+        except TimeoutError:
+            raise MountError(
+                f"no gimbal manager answered within {cfg.gimbal_probe_s:g} s: for a camera "
+                "fixed to the airframe (or on a gimbal the runner may not drive) give "
+                "--camera-pitch DEG"
+            ) from None
+        gimbal_id = found.gimbals[0].gimbal_id
+        try:
             async with asyncio.timeout(cfg.command_timeout_s):
-                await self.gimbal.take_control(self._gimbal_id, ControlMode.PRIMARY)
+                await self.gimbal.take_control(gimbal_id, ControlMode.PRIMARY)
+        except (TimeoutError, GimbalError) as exc:
+            raise MountError(f"the gimbal manager did not give control: {exc!r}") from None
+        self._gimbal_id = gimbal_id
+        return f"gimbal {gimbal_id}, driven by the runner"
+
+    async def set_gimbal_pitch(self, pitch_deg: float) -> None:
+        """Point the gimbal (after :meth:`prepare_camera`); nothing to do for a fixed camera."""
+        cfg = self.config
+        if self._fixed_camera:
+            return
+        if self._gimbal_id is None:
+            raise MountError("set_gimbal_pitch before prepare_camera")
         async with asyncio.timeout(cfg.command_timeout_s):
             await self.gimbal.set_angles(
                 self._gimbal_id, 0.0, pitch_deg, 0.0, GimbalMode.YAW_FOLLOW, SendMode.ONCE

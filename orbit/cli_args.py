@@ -107,6 +107,7 @@ TYPES: dict[str, Callable[[str], Any]] = {
     "bool": parse_bool,
     "str": str,
     "int | None": int,
+    "float | None": float,
     "str | None": str,
     "tuple[int, int]": parse_range,
     "tuple[str, ...]": parse_names,

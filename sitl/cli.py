@@ -36,6 +36,13 @@ def add_sitl_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subject-lat", type=float, default=37.4)
     p.add_argument("--subject-lon", type=float, default=-122.0)
     p.add_argument("--subject-alt", type=float, default=10.0, help="ground AMSL at the subject")
+    p.add_argument(
+        "--fixed-camera-pitch",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="simulate a vehicle without a gimbal, its camera fixed at DEG (negative is down)",
+    )
 
 
 def run_sitl(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -59,5 +66,6 @@ def run_sitl(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             operator_hostile=tuple(v for v in args.operator_hostile.split(",") if v),
             clock_rate=args.clock_rate,
             space_out=args.space_out,
+            fixed_camera_pitch_deg=args.fixed_camera_pitch,
         )
     )

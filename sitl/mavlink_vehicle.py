@@ -45,6 +45,15 @@ SENSORS = (
     | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_PREARM_CHECK
 )  # fmt: skip
 """SYS_STATUS bits, present, enabled and healthy: MAVSDK's global-position-ok and armable."""
+GIMBAL_MESSAGES = (
+    M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
+    M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS,
+    M.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION,
+    M.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION,
+)
+"""What a vehicle without a gimbal never sends."""
+GIMBAL_COMMANDS = (M.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW)
+"""What a vehicle without a gimbal never acknowledges (PX4's stock airframe: no ACK at all)."""
 GIMBAL_CAPS = 32 | 256 | 512
 """HAS_PITCH_AXIS | HAS_YAW_AXIS | HAS_YAW_FOLLOW, the same bits for gimbal manager and device."""
 MODES = {m.value: m for m in FlightMode}
@@ -93,9 +102,16 @@ class MavlinkVehicle:
             (M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS, 10, self._gimbal_attitude),
             (M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS, 1, self._gimbal_status),
         ):  # fmt: skip
+            if msg_id in GIMBAL_MESSAGES and not self.has_gimbal:
+                continue
             self._streams[msg_id] = [1.0 / hz, 0.0, build]
 
     # --- public API ---
+
+    @property
+    def has_gimbal(self) -> bool:
+        """Whether the camera is on a gimbal this autopilot manages (else it is fixed)."""
+        return self.config.fixed_camera_pitch_deg is None
 
     @property
     def ports(self) -> tuple[int, int]:
@@ -222,7 +238,11 @@ class MavlinkVehicle:
         elif kind == "PARAM_REQUEST_LIST":
             for name in PARAMS:
                 self._param_value(name)
-        elif kind == "GIMBAL_MANAGER_SET_ATTITUDE" and all(map(math.isfinite, msg.q)):
+        elif (
+            kind == "GIMBAL_MANAGER_SET_ATTITUDE"
+            and self.has_gimbal
+            and all(map(math.isfinite, msg.q))
+        ):
             w, x, y, z = msg.q
             pitch = math.degrees(math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x)))))
             yaw = math.degrees(math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
@@ -240,6 +260,8 @@ class MavlinkVehicle:
         )
 
     def _command(self, msg: Any) -> None:
+        if msg.command in GIMBAL_COMMANDS and not self.has_gimbal:
+            return  # nobody here to answer
         p = [msg.param1, msg.param2, msg.param3, msg.param4]
         if msg.get_type() == "COMMAND_INT":
             frame = msg.frame
@@ -303,7 +325,8 @@ class MavlinkVehicle:
             # Yaw is only followed in the vehicle frame (no HAS_YAW_LOCK capability is offered).
             ok = not int(p[4]) & M.GIMBAL_MANAGER_FLAGS_YAW_LOCK and v.set_gimbal(p[0], p[1])
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
-            known = (280, 283, *self._streams)  # GIMBAL_MANAGER/DEVICE_INFORMATION
+            gimbal_info = (280, 283) if self.has_gimbal else ()  # GIMBAL_MANAGER/DEVICE_INFO
+            known = (*gimbal_info, *self._streams)
             return ACCEPTED if int(p[0]) in known else UNSUPPORTED
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             stream = self._streams.get(int(p[0]))

@@ -68,6 +68,9 @@ class SitlConfig:
     """Wall seconds without a ground-station heartbeat before the failsafe."""
     space_out: Path | None = None
     """Write the scene's exploration space (orbit.coco format) here, for AP in the runner."""
+    fixed_camera_pitch_deg: float | None = None
+    """None: the camera is on a gimbal the vehicle manages; a number: no gimbal, the camera
+    fixed at this pitch (negative is down)."""
 
 
 def home_position(config: SitlConfig) -> tuple[float, float, float]:
@@ -98,6 +101,7 @@ class SitlService:
             home_alt_amsl_m=alt,
             clock_rate=config.clock_rate,
             gcs_timeout_s=config.gcs_timeout_s,
+            fixed_camera_pitch_deg=config.fixed_camera_pitch_deg,
         )
         self.vehicle = MavlinkVehicle(self.vehicle_config, gcs_port=config.gcs_port)
         cam_cfg = SimCameraConfig(

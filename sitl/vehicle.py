@@ -44,6 +44,10 @@ class VehicleConfig:
     max_gimbal_rate_deg_s: float = 90.0
     gimbal_pitch_range_deg: tuple[float, float] = (-90.0, 30.0)
     """Mechanical pitch limits of the gimbal (negative is down)."""
+    fixed_camera_pitch_deg: float | None = None
+    """None: the camera is on a gimbal the autopilot manages. A number: there is no gimbal,
+    the camera is fixed at this pitch (negative is down), and gimbal commands go unanswered,
+    as on PX4's stock airframe."""
     takeoff_alt_m: float = 10.0
     """Default takeoff altitude above home (PX4's MIS_TAKEOFF_ALT)."""
     arrival_tolerance_m: float = 0.2
@@ -185,11 +189,12 @@ class KinematicVehicle:
         self.config = cfg = config or VehicleConfig()
         self.time_s, self.yaw_deg = 0.0, 0.0
         self.pos, self.vel = np.zeros(3), np.zeros(3)
-        self.gimbal = np.zeros(2)  # pitch, yaw relative to the nose
+        fixed = [cfg.fixed_camera_pitch_deg or 0.0, 0.0]
+        self.gimbal = np.array(fixed)  # pitch, yaw relative to the nose
         self.armed, self.mode, self.landed = False, FlightMode.HOLD, LandedState.ON_GROUND
         self.takeoff_alt_m, self.rtl_altitude_m = cfg.takeoff_alt_m, cfg.rtl_altitude_m
         self.cruise_speed_m_s = cfg.max_speed_m_s
-        self._target, self._target_yaw, self._gimbal_target = np.zeros(3), 0.0, np.zeros(2)
+        self._target, self._target_yaw, self._gimbal_target = np.zeros(3), 0.0, np.array(fixed)
         self._rtl_phase = ""  # "climb", "return", "land"
         self._orbit: tuple[float, float, float, float, float] | None = None
         self._landed_at: float | None = None
@@ -292,7 +297,10 @@ class KinematicVehicle:
         return True
 
     def set_gimbal(self, pitch_deg: float = math.nan, yaw_deg: float = math.nan) -> bool:
-        """Point the camera; NaN keeps an axis, pitch is clamped to the mechanical range."""
+        """Point the camera; NaN keeps an axis, pitch is clamped to the mechanical range. A
+        fixed camera does not move (False)."""
+        if self.config.fixed_camera_pitch_deg is not None:
+            return False
         lo, hi = self.config.gimbal_pitch_range_deg
         self._gimbal_target[0] = min(hi, max(lo, _or(pitch_deg, self._gimbal_target[0])))
         self._gimbal_target[1] = _wrap180(_or(yaw_deg, self._gimbal_target[1]))

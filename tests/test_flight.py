@@ -78,6 +78,7 @@ def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
     args = _args(out, "--steps", "12", "--policy", "jump7", "--seed", "1", "--clock-rate", "8")
     summary = fly_sitl(args, "embedded")
     assert summary == json.loads((out / "summary.json").read_text())
+    assert summary["camera_mount"] == "gimbal 1, driven by the runner"
     assert summary["steps"] == 12 and len(summary["actions"]) == 12
     assert summary["faults"] == []
     assert summary["requests"] == summary["interactions"] == summary["actions"].count("request")
@@ -575,3 +576,29 @@ def test_a_camera_that_stalls_mid_orbit_ends_it_with_status_5_and_lands(
     assert "Traceback" not in caplog.text
     steps = _steps_per_entity(out / "flight.rrd")  # closed and readable
     assert steps["/camera/image"] == list(range(summary["steps"]))
+
+
+@pytest.mark.slow
+def test_a_vehicle_without_a_gimbal_flies_with_a_fixed_camera_or_is_refused(
+    tmp_path: Path, start_sitl: Any, capsys: pytest.CaptureFixture
+) -> None:
+    """Like PX4's stock airframe, this simulated vehicle has no gimbal manager and answers no
+    gimbal command: without --camera-pitch the runner finds that out before arming (exit 3,
+    one line); with it, the orbit is flown pointing with yaw alone and the summary says so."""
+    sitl = start_sitl(seed=3, clock_rate=8.0, fixed_camera_pitch_deg=-30.0)
+    info = sitl.info
+    base = ["fly", "--connect", info["mavlink"], "--subject", ",".join(map(str, info["subject"]))]
+    base += ["--camera", info["camera"], "--steps", "2", "--policy", "jump7"]
+    assert main([*base, "--out", str(tmp_path / "refused")]) == 3
+    out = capsys.readouterr().out
+    assert "no gimbal manager answered" in out and "--camera-pitch" in out
+    refused = json.loads((tmp_path / "refused" / "summary.json").read_text())
+    assert refused["steps"] == 0 and refused["safe_state"] in ("not flown", "on ground")
+    assert refused["final"] in (None, {"armed": False, "landed": "ON_GROUND"})
+
+    fixed = tmp_path / "fixed"
+    assert main([*base, "--camera-pitch", "-30", "--out", str(fixed)]) == 0
+    summary = json.loads((fixed / "summary.json").read_text())
+    assert summary["camera_mount"].startswith("fixed camera at -30 deg")
+    assert summary["steps"] == 2 and summary["safe_state"] == "returned and landed"
+    _check_orbit(summary)  # yaw alone still faces the subject at every orbit point

@@ -48,6 +48,8 @@ CASES = [
     (["--frame-timeout", "0"], "--frame-timeout"),
     (["--mqtt", ":99999"], "--mqtt"),
     (["--stop-when-idle", "1"], "--stop-when-idle"),
+    (["--camera-pitch", "-10"], "--camera-pitch: fixed_pitch_deg -10"),  # cannot see the orbit
+    (["--camera-pitch", "nan"], "--camera-pitch"),
 ]
 
 
