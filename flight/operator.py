@@ -184,6 +184,11 @@ def _excerpt(payload: bytes) -> str:
     return text + ("..." if len(payload) > EXCERPT_CHARS else "")
 
 
+REPUBLISH_AFTER_S = (1.0, 2.0, 4.0)
+"""After a reconnect, waiting requests are sent again after these pauses (7 s in all, longer
+than the 5 s longest backoff of the other side's reconnection)."""
+
+
 class OperatorChannel:
     """An MQTT connection that sends view requests and matches the operator's replies.
 
@@ -209,6 +214,7 @@ class OperatorChannel:
         self._reader: asyncio.Task[None] | None = None
         self._pending: dict[str, _Pending] = {}
         self._finished: OrderedDict[str, str] = OrderedDict()  # id -> "late" | "answered"
+        self._catch_up: asyncio.Task[None] | None = None  # re-sends after a reconnect
         self._closed = False
 
     async def __aenter__(self) -> Self:
@@ -232,6 +238,8 @@ class OperatorChannel:
 
     async def __aexit__(self, *exc_info: object) -> None:
         self._closed = True
+        if self._catch_up is not None:
+            self._catch_up.cancel()
         if self._reader is not None:
             self._reader.cancel()
             with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
@@ -245,8 +253,25 @@ class OperatorChannel:
         return self._session.outages
 
     async def _republish(self, client: aiomqtt.Client) -> None:
-        """After a reconnect: the requests still waiting go out again (a reply to the first
-        copy and one to the second are the same answer; the later one is a duplicate)."""
+        """After a reconnect: the requests still waiting go out again, now and a few more times
+        over the next seconds (:data:`REPUBLISH_AFTER_S`). The operator lost the broker too and
+        may come back later than the drone: a copy sent before it has subscribed again is lost
+        (the restarted broker keeps no sessions). The console's page and the simulated
+        operator show each request id once; a second reply to one is a duplicate."""
+        await self._publish_waiting(client)
+        if self._catch_up is not None:
+            self._catch_up.cancel()
+        self._catch_up = asyncio.create_task(self._publish_again(client), name="republish")
+
+    async def _publish_again(self, client: aiomqtt.Client) -> None:
+        for delay in REPUBLISH_AFTER_S:
+            await asyncio.sleep(delay)
+            if self._session.client is not client or not self._pending:
+                return
+            with contextlib.suppress(aiomqtt.MqttError):
+                await self._publish_waiting(client)
+
+    async def _publish_waiting(self, client: aiomqtt.Client) -> None:
         for pending in list(self._pending.values()):
             if not pending.future.done():
                 topic, qos = self.config.request_topic, self.config.qos

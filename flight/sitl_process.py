@@ -48,6 +48,10 @@ class SitlProcessConfig:
     fixed_camera_pitch_deg: float | None = None
     """None: the simulated camera is on a gimbal; a number: no gimbal, the camera fixed at this
     pitch (what ``--camera-pitch`` flies)."""
+    px4: str | None = None
+    """Fly a real autopilot instead of the kinematic vehicle: the pymavlink URL of its
+    ground-station stream (PX4 SITL: udpin:0.0.0.0:14550), whose pose the camera renders from;
+    the runner flies it on udpin://0.0.0.0:14540. Start PX4 first (docs/px4.md)."""
     log_path: Path | None = None
     """The simulator's stderr (its log); None: discarded."""
     start_timeout_s: float = 90.0
@@ -106,6 +110,8 @@ def _command(cfg: SitlProcessConfig) -> list[str]:
         cmd += ["--operator-hostile", ",".join(cfg.operator_hostile)]
     if cfg.fixed_camera_pitch_deg is not None:
         cmd += ["--fixed-camera-pitch", str(cfg.fixed_camera_pitch_deg)]
+    if cfg.px4 is not None:
+        cmd += ["--px4", cfg.px4]
     return cmd
 
 

@@ -12,8 +12,9 @@ from flight.vehicle_link import MountConfig
 from orbit.cli_args import add_config_flags, config_error, given_values, non_negative_int
 from orbit.geometry import OrbitConfig
 
-SITL_FLAGS = ("seed", "clock_rate")
-"""SitlProcessConfig fields: the simulated scene and its clock."""
+SITL_FLAGS = ("seed", "clock_rate", "px4")
+"""SitlProcessConfig fields: the simulated scene, its clock, and a real autopilot instead of
+the kinematic vehicle."""
 ORBIT_FLAGS = {"distance_m": "--standoff", "elevation_deg": "--elevation"}
 """OrbitConfig fields, by the flags that set them."""
 FENCE_FLAGS = {"max_radius_m": "--max-radius", "max_altitude_m": "--max-altitude"}

@@ -66,8 +66,9 @@ class LinkConfig:
     takeoff_altitude_m: float = 10.0
     close_timeout_s: float = 10.0
     """On close, how long to wait for MAVSDK calls still running in their threads."""
-    gimbal_probe_s: float = 3.0
-    """How long to wait for a gimbal manager to announce itself before arming."""
+    gimbal_probe_s: float = 10.0
+    """How long to wait for a gimbal manager to announce itself before arming (MAVSDK lists
+    PX4's about 5 s after connecting)."""
 
 
 class MountError(RuntimeError):

@@ -37,6 +37,19 @@ def add_sitl_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subject-lon", type=float, default=-122.0)
     p.add_argument("--subject-alt", type=float, default=10.0, help="ground AMSL at the subject")
     p.add_argument(
+        "--px4",
+        default=None,
+        metavar="URL",
+        help="replace the kinematic vehicle by a real autopilot: the camera renders from the "
+        "pose on its ground-station stream (PX4 SITL: udpin:0.0.0.0:14550)",
+    )
+    p.add_argument(
+        "--px4-api",
+        default="udpin://0.0.0.0:14540",
+        metavar="URL",
+        help="with --px4: the MAVSDK URL the runner flies the autopilot on",
+    )
+    p.add_argument(
         "--fixed-camera-pitch",
         type=float,
         default=None,
@@ -67,5 +80,7 @@ def run_sitl(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             clock_rate=args.clock_rate,
             space_out=args.space_out,
             fixed_camera_pitch_deg=args.fixed_camera_pitch,
+            px4=args.px4,
+            px4_api=args.px4_api,
         )
     )

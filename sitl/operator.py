@@ -17,6 +17,7 @@ import base64
 import json
 import logging
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Self
@@ -55,6 +56,9 @@ HOSTILE_VARIANTS = (
 """Malformed replies a hostile operator sends; all but ``duplicate`` go before the real reply.
 ``deep_nesting``, ``long_number`` and ``huge_number`` are the payloads that once raised
 RecursionError, ValueError and OverflowError inside the parser and silenced the channel."""
+SEEN_REQUESTS = 4096
+"""Request ids remembered, so that a request the drone sends again is answered once, as a
+person at the console (whose page shows each request once) would."""
 
 
 @dataclass(frozen=True)
@@ -119,6 +123,7 @@ class SimulatedOperator:
         self.hostile_sent = 0
         self.refused = 0
         self.bad_requests = 0
+        self._seen: OrderedDict[str, None] = OrderedDict()  # request ids already taken up
         self._rng = np.random.default_rng(config.seed)
         self._session = Session(
             "simulated operator",
@@ -191,6 +196,11 @@ class SimulatedOperator:
             self.bad_requests += 1
             log.warning("simulated operator: ignoring malformed request %r", payload[:120])
             return None
+        if req["request_id"] in self._seen:  # a copy the drone sent again after an outage
+            return None
+        self._seen[req["request_id"]] = None
+        while len(self._seen) > SEEN_REQUESTS:
+            self._seen.popitem(last=False)
         self.requests.append(req["frame_id"])
         return req
 

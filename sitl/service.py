@@ -7,6 +7,10 @@ space directory when one was written); the service then runs until SIGINT or SIG
 
 The orbit centre reported as ``subject`` is the scene's perturbed aim point (the centre the
 exploration space's views circle), so views flown around it match the space used for AP.
+
+With ``px4`` set, a real autopilot (PX4 SITL) replaces the kinematic vehicle: the camera renders
+from the pose it reports (:mod:`sitl.px4_pose`), the world is placed ``home_offset_m`` north
+of its home, and the runner is told to fly it on ``px4_api``.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import logging
 import os
 import signal
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -30,6 +35,7 @@ from scenes.world import SceneConfig, generate_scene
 from sitl.camera import SimCamera, SimCameraConfig
 from sitl.mavlink_vehicle import MavlinkVehicle
 from sitl.operator import SimulatedOperator, SimulatedOperatorConfig
+from sitl.px4_pose import AutopilotPoseSource
 from sitl.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
@@ -71,6 +77,13 @@ class SitlConfig:
     fixed_camera_pitch_deg: float | None = None
     """None: the camera is on a gimbal the vehicle manages; a number: no gimbal, the camera
     fixed at this pitch (negative is down)."""
+    px4: str | None = None
+    """pymavlink URL of a real autopilot's ground-station stream, which replaces the kinematic
+    vehicle (PX4 SITL: ``udpin:0.0.0.0:14550``); None: the kinematic vehicle."""
+    px4_api: str = "udpin://0.0.0.0:14540"
+    """The MAVSDK URL a runner flies that autopilot on (reported as ``mavlink``)."""
+    px4_timeout_s: float = 60.0
+    """How long to wait for the autopilot's home position."""
 
 
 def home_position(config: SitlConfig) -> tuple[float, float, float]:
@@ -94,32 +107,42 @@ class SitlService:
         self.config = config
         self.scene_config = SceneConfig(image_size=config.camera_size)
         self.scene = generate_scene(self.scene_config, config.seed)
-        lat, lon, alt = home_position(config)
-        self.vehicle_config = VehicleConfig(
-            home_lat_deg=lat,
-            home_lon_deg=lon,
-            home_alt_amsl_m=alt,
-            clock_rate=config.clock_rate,
-            gcs_timeout_s=config.gcs_timeout_s,
-            fixed_camera_pitch_deg=config.fixed_camera_pitch_deg,
-        )
-        self.vehicle = MavlinkVehicle(self.vehicle_config, gcs_port=config.gcs_port)
+        self.vehicle: MavlinkVehicle | None = None
+        self.autopilot: AutopilotPoseSource | None = None
+        pose_source: Callable[[], Any]
+        if config.px4 is None:
+            self.subject = (config.subject_lat, config.subject_lon, config.subject_alt_amsl)
+            self.home = home_position(config)
+            self.vehicle_config = VehicleConfig(
+                home_lat_deg=self.home[0],
+                home_lon_deg=self.home[1],
+                home_alt_amsl_m=self.home[2],
+                clock_rate=config.clock_rate,
+                gcs_timeout_s=config.gcs_timeout_s,
+                fixed_camera_pitch_deg=config.fixed_camera_pitch_deg,
+            )
+            self.vehicle = MavlinkVehicle(self.vehicle_config, gcs_port=config.gcs_port)
+            pose_source, self.mavlink_url = self.vehicle.pose, self.vehicle.connection_url
+        else:
+            self.autopilot = AutopilotPoseSource(config.px4, config.fixed_camera_pitch_deg)
+            self.home = self.autopilot.start(config.px4_timeout_s).home or (0.0, 0.0, 0.0)
+            lat, lon, _ = pymap3d.enu2geodetic(0.0, config.home_offset_m, 0.0, *self.home)
+            self.subject = (float(lat), float(lon), self.home[2])  # flat ground at home's height
+            pose_source, self.mavlink_url = self.autopilot.pose, config.px4_api
         cam_cfg = SimCameraConfig(
-            origin_lat=config.subject_lat,
-            origin_lon=config.subject_lon,
-            origin_alt_amsl=config.subject_alt_amsl,
+            origin_lat=self.subject[0],
+            origin_lon=self.subject[1],
+            origin_alt_amsl=self.subject[2],
             size=config.camera_size,
             fps=config.camera_fps,
             port=config.camera_port,
         )
-        self.camera = SimCamera(self.scene, cam_cfg, self.vehicle.pose)
+        self.camera = SimCamera(self.scene, cam_cfg, pose_source)
 
     def orbit_centre(self) -> tuple[float, float, float]:
         """Geodetic position of the scene's orbit centre (what the runner flies around)."""
-        c, cfg = self.scene.centre, self.config
-        lat, lon, alt = pymap3d.enu2geodetic(
-            c[0], c[1], c[2], cfg.subject_lat, cfg.subject_lon, cfg.subject_alt_amsl
-        )
+        c = self.scene.centre
+        lat, lon, alt = pymap3d.enu2geodetic(c[0], c[1], c[2], *self.subject)
         return float(lat), float(lon), float(alt)
 
     def write_space(self) -> Path | None:
@@ -137,13 +160,14 @@ class SitlService:
     def start(self) -> dict[str, Any]:
         """Start vehicle and camera; returns the connection strings."""
         space = self.write_space()
-        self.vehicle.start()
+        if self.vehicle is not None:
+            self.vehicle.start()
         self.camera.start()
         info = {
-            "mavlink": self.vehicle.connection_url,
+            "mavlink": self.mavlink_url,
             "camera": self.camera.stream_url,
             "subject": list(self.orbit_centre()),
-            "home": list(home_position(self.config)),
+            "home": list(self.home),
             "space": None if space is None else str(space),
             "mission_id": self.config.mission_id,
         }
@@ -152,7 +176,10 @@ class SitlService:
 
     def stop(self) -> None:
         self.camera.stop()
-        self.vehicle.stop()
+        if self.vehicle is not None:
+            self.vehicle.stop()
+        if self.autopilot is not None:
+            self.autopilot.stop()
 
     async def run(self, stop: asyncio.Event) -> None:
         """Run the simulated operator (if a broker is given) until ``stop`` is set."""

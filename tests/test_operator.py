@@ -419,6 +419,39 @@ def test_a_broker_restart_is_ridden_through_by_both_sides() -> None:
     assert seen == 2
 
 
+def test_an_operator_back_after_the_drone_still_gets_the_waiting_request() -> None:
+    """After an outage the drone may reconnect before the operator does: the request it sends
+    again at once is then lost (a restarted broker keeps no sessions), so it sends it again a
+    few times over the next seconds; the operator answers the first copy it sees, once."""
+    from flight.broker import free_port
+
+    port = free_port()
+    _, sim = configs(port, "late")
+    cfg = OperatorConfig(port=port, mission_id="late", timeout_s=15.0)
+    first = MosquittoBroker(port=port).start()
+
+    async def main() -> tuple[OperatorAnswer, int, int]:
+        async with OperatorChannel(cfg) as channel:
+            asked = asyncio.create_task(channel.request(view(), 3, 36.0, 7))
+            await asyncio.sleep(0.2)  # sent; nobody listens yet
+            first.stop()
+            await wait_until(lambda: channel.outages == 1, timeout=10.0)
+            with MosquittoBroker(port=port):
+                await wait_until(lambda: channel._session.client is not None, timeout=10.0)
+                await asyncio.sleep(0.3)  # the drone's first copy has gone out, unheard
+                async with SimulatedOperator(sim, TRUTH.get) as late:
+                    answer = await asked
+                    await asyncio.sleep(4.5)  # the remaining copies arrive and are ignored
+                    return answer, len(late.requests), late.replies_sent
+
+    try:
+        answer, seen, sent = run(main(), timeout=60.0)
+    finally:
+        first.stop()
+    assert answer.visible and answer.step == 3
+    assert seen == 1 and sent == 1  # one request taken up, one answer, however many copies
+
+
 def test_without_the_missions_secret_no_reply_is_accepted(mosquitto: MosquittoBroker) -> None:
     """A client on the broker that lacks the mission's secret cannot train the drone: its
     replies (unsigned, or signed with another secret) are refused; the operator's are not."""

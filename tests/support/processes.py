@@ -8,6 +8,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 """The repository root: children run there and import the project from it."""
+SHARED = Path(os.environ.get("CURIOSITY_SHARED", REPO.parent / "shared"))
+"""The read-only ``shared/`` tree beside the checkout (PX4, real photographs); tests that need
+it skip, naming this path, where it is absent. ``CURIOSITY_SHARED`` points elsewhere."""
 
 
 def curiosity_command(*args: str) -> list[str]:
