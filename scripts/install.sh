@@ -12,6 +12,8 @@ if [[ "${1:-}" == "--test" ]]; then
   missing=()
   command -v mosquitto >/dev/null 2>&1 || missing+=(mosquitto)
   [[ -x /usr/bin/chromium ]] || missing+=(chromium)
+  # The PX4 SITL tests unpack ../shared/px4's .tar.zst.
+  command -v zstd >/dev/null 2>&1 || missing+=(zstd)
   if [[ ${#missing[@]} -gt 0 ]]; then
     sudo=""
     [[ $(id -u) -eq 0 ]] || sudo="sudo"
