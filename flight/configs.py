@@ -36,7 +36,7 @@ class MissionConfig:
     orbit: OrbitConfig = field(default_factory=OrbitConfig)
     steps: int = 12
     """Agent steps T: one action (stay, ask, left, right) each."""
-    policy: str = "orbit"
+    policy: str = "agent"
     """Who chooses each action: agent, orbit, jumpN, random, histT or uncertainty."""
     checkpoint: str | None = None
     """The agent's checkpoint file; none means the shipped agent."""

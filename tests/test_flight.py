@@ -443,7 +443,8 @@ def test_an_idle_policy_ends_the_orbit_early_and_lands(tmp_path: Path, start_sit
     out = tmp_path / "idle"
     sitl = start_sitl(seed=3, clock_rate=8.0, space_out=out / "space")
     # the rule is on by default for the agent only; this flight names the agent's count
-    assert Mission(sitl_mission_config(_args(out), sitl.info)).idle_config.moves == 0
+    orbit = sitl_mission_config(_args(out, "--policy", "orbit"), sitl.info)
+    assert Mission(orbit).idle_config.moves == 0
     agent = sitl_mission_config(_args(out, "--policy", "agent"), sitl.info)
     assert Mission(agent).idle_config == IdleConfig()
     moves = IdleConfig().moves
