@@ -102,6 +102,7 @@ class Mission:
         self.ap_history: list[float] = []
         self.safe_state = "not flown"
         self.camera_mount: str | None = None  # how the camera is pointed, once known
+        self.link_loss_failsafe: str | None = None  # what the autopilot does if we vanish
         self.interrupted = False
         self.signals: list[str] = []
         """The signals received, in order (the first ends the orbit; see :meth:`run`)."""
@@ -285,6 +286,7 @@ class Mission:
         check_geofence(self.geo, home, cfg.fence)
         self.camera_mount = await link.prepare_camera(cfg.mount)
         log.info("camera: %s", self.camera_mount)
+        self.link_loss_failsafe = await link.ensure_link_loss_return()
         recording.log_event(self.rec, 0, f"camera: {self.camera_mount}")
         async with camera_source(cfg.camera) as cam:
             first = await cam.frame(timeout=cfg.frame_timeout_s)  # pre-flight: it streams
@@ -438,6 +440,7 @@ class Mission:
             "faults": self.faults,
             "safe_state": self.safe_state,
             "camera_mount": self.camera_mount,
+            "link_loss_failsafe": self.link_loss_failsafe,
             "signals": self.signals,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "final": self.final,

@@ -68,6 +68,7 @@ class _Survey:
         self.faults: list[str] = []
         self.safe_state = "not flown"
         self.camera_mount: str | None = None  # how the camera is pointed, once known
+        self.link_loss_failsafe: str | None = None  # what the autopilot does if we vanish
         self.final: dict[str, Any] | None = None
         self.home: tuple[float, float, float] | None = None
         self.started = _now_utc()
@@ -187,6 +188,7 @@ class _Survey:
         check_geofence(self.geo, self.home, cfg.fence)
         self.camera_mount = await link.prepare_camera(cfg.mount)
         log.info("camera: %s", self.camera_mount)
+        self.link_loss_failsafe = await link.ensure_link_loss_return()
         async with camera_source(cfg.camera) as cam:
             first = await cam.frame(timeout=cfg.frame_timeout_s)  # pre-flight: it streams
             log.info("camera %s streams %dx%d", cfg.camera, *first.image.shape[1::-1])
@@ -227,6 +229,7 @@ class _Survey:
             "faults": self.faults,
             "safe_state": self.safe_state,
             "camera_mount": self.camera_mount,
+            "link_loss_failsafe": self.link_loss_failsafe,
             "final": self.final,
         }
 

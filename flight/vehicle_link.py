@@ -27,12 +27,19 @@ from mavsdk.asyncio.plugins.gimbal import (
     GimbalMode,
     SendMode,
 )
+from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
 
 from flight.geofence import Waypoint
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+
+
+LINK_LOSS_PARAM = "NAV_DLL_ACT"
+"""PX4's action on losing the ground-station data link (0: none)."""
+LINK_LOSS_RETURN = 2
+"""``NAV_DLL_ACT`` value for Return mode."""
 
 
 class LinkError(RuntimeError):
@@ -147,6 +154,7 @@ class VehicleLink:
         self._handle: Any = None
         self.telemetry: Any = None
         self.action: Any = None
+        self.param: Any = None
         self.gimbal: Any = None
         self._gimbal_id: int | None = None
         self._fixed_camera = False
@@ -172,6 +180,7 @@ class VehicleLink:
         if system is None:
             raise LinkError(f"no autopilot on {self.url} within {cfg.connect_timeout_s:g} s")
         self.telemetry, self.action = TelemetryAsync(system), ActionAsync(system)
+        self.param = ParamAsync(system)
         self.gimbal = GimbalAsync(system)
         log.info("connected to the autopilot on %s", self.url)
 
@@ -265,6 +274,41 @@ class VehicleLink:
         log.info("vehicle healthy; home %.7f %.7f %.1f m AMSL", *self.home)
         return self.home
 
+    async def ensure_link_loss_return(self) -> str:
+        """Before arming: make sure the autopilot comes home by itself if this runner dies or
+        its link drops. PX4 ships with its data-link-loss failsafe off (``NAV_DLL_ACT`` 0, as in
+        its SITL); the runner then sets it to Return (2) and says so. Another action the
+        owner chose is left alone, and an autopilot without the parameter (the kinematic
+        vehicle, whose failsafe is built in) keeps its own. Returns what applies."""
+        try:
+            action = await self._blocking(self.param.get_param_int(LINK_LOSS_PARAM))
+        except (ParamError, TimeoutError) as exc:
+            return f"the autopilot's own (no {LINK_LOSS_PARAM}: {exc})"
+        if action != 0:
+            return f"{LINK_LOSS_PARAM} {action}, as set on the autopilot"
+        try:
+            await self._blocking(self.param.set_param_int(LINK_LOSS_PARAM, LINK_LOSS_RETURN))
+        except (ParamError, TimeoutError) as exc:
+            log.warning("could not turn on the link-loss failsafe: %s", exc)
+            return f"none: {LINK_LOSS_PARAM} 0 and not settable ({exc})"
+        log.warning(
+            "the autopilot's data-link-loss failsafe was off (%s 0): set to Return (%d), so "
+            "that the vehicle comes home if the runner dies",
+            LINK_LOSS_PARAM,
+            LINK_LOSS_RETURN,
+        )
+        return f"Return ({LINK_LOSS_PARAM} set from 0 to {LINK_LOSS_RETURN} by the runner)"
+
+    async def _blocking(self, call: Any) -> Any:
+        """Await a MAVSDK call that blocks a worker thread, within ``command_timeout_s``; the
+        task is kept so that close() waits for it rather than destroying the library under it."""
+        task = asyncio.ensure_future(call)
+        self._inflight.add(task)
+        task.add_done_callback(self._inflight.discard)
+        task.add_done_callback(lambda t: t.cancelled() or t.exception())  # retrieved: no warning
+        async with asyncio.timeout(self.config.command_timeout_s):
+            return await asyncio.shield(task)
+
     async def _command(self, name: str, *args: Any, retries: int = 0) -> None:
         """Send one command and await its ack; ``retries`` more tries after an ack timeout
         (only for idempotent commands: goto, hold, return)."""
@@ -278,15 +322,8 @@ class VehicleLink:
                 log.warning("%s: %s; retrying", name, exc)
 
     async def _command_once(self, name: str, *args: Any) -> None:
-        # MAVSDK runs the blocking call in a worker thread that a timeout cannot stop; keep the
-        # task so that close() waits for it rather than destroying the library under it.
-        task = asyncio.ensure_future(getattr(self.action, name)(*args))
-        self._inflight.add(task)
-        task.add_done_callback(self._inflight.discard)
-        task.add_done_callback(lambda t: t.cancelled() or t.exception())  # retrieved: no warning
         try:
-            async with asyncio.timeout(self.config.command_timeout_s):
-                await asyncio.shield(task)
+            await self._blocking(getattr(self.action, name)(*args))
         except ActionError as exc:
             raise LinkError(f"{name} refused: {exc}") from exc
         except TimeoutError:

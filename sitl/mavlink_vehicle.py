@@ -17,6 +17,7 @@ import logging
 import math
 import select
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -39,6 +40,9 @@ PARAMS = {
     "MPC_XY_CRUISE": "cruise_speed_m_s",
 }
 """PX4 parameters served (all REAL32), and the KinematicVehicle attribute each one is."""
+INT_PARAMS = {"NAV_DLL_ACT": 2}
+"""PX4 integer parameters served read-only: the link-loss action is Return (2), which the
+built-in failsafe does (Hold, then RTL). Sent bytewise, as PX4 sends its INT32 parameters."""
 SENSORS = (
     M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
     | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
@@ -251,6 +255,11 @@ class MavlinkVehicle:
 
     def _param_value(self, name: str) -> None:
         """Echo a parameter; an unknown one gets no answer, as PX4 does."""
+        if name in INT_PARAMS:
+            bits = struct.unpack("<f", struct.pack("<i", INT_PARAMS[name]))[0]
+            count, index = len(PARAMS) + len(INT_PARAMS), len(PARAMS) + list(INT_PARAMS).index(name)
+            self._mav.param_value_send(name.encode(), bits, M.MAV_PARAM_TYPE_INT32, count, index)
+            return
         if name not in PARAMS:
             log.info("unknown parameter %r", name)
             return

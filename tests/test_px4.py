@@ -25,7 +25,7 @@ import pytest
 from curiosity_cli import main
 from flight.runtime import die_with_parent
 from orbit.geometry import OrbitConfig
-from tests.support.processes import SHARED
+from tests.support.processes import REPO, SHARED, child_env, curiosity_command
 
 TARBALL = SHARED / "px4" / "px4-sitl-sih-v1.16.2.tar.zst"
 GCS_STREAM = "udpin:0.0.0.0:14550"
@@ -126,3 +126,62 @@ def test_px4_without_a_gimbal_needs_a_fixed_camera_pitch(
     assert summary["camera_mount"].startswith("fixed camera at -30 deg")
     assert summary["safe_state"] == "returned and landed"
     _check_orbit_on_px4(summary)
+
+
+def _px4_state(conn: Any) -> tuple[bool, int] | None:
+    """(armed, landed state) from PX4's next HEARTBEAT and EXTENDED_SYS_STATE, or None."""
+    from pymavlink import mavutil
+
+    armed, landed = None, None
+    deadline = time.monotonic() + 5
+    while (armed is None or landed is None) and time.monotonic() < deadline:
+        msg = conn.recv_match(type=["HEARTBEAT", "EXTENDED_SYS_STATE"], blocking=True, timeout=1)
+        if msg is None or msg.get_srcComponent() != 1:
+            continue
+        if msg.get_type() == "HEARTBEAT":
+            armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        else:
+            landed = msg.landed_state
+    return None if armed is None or landed is None else (armed, landed)
+
+
+@pytest.mark.parametrize("px4", [False], indirect=True)
+def test_a_runner_killed_mid_orbit_leaves_px4_to_come_home(tmp_path: Path, px4: Any) -> None:
+    """SIGKILL cannot be handled: PX4's data-link-loss failsafe, which the runner turned on
+    before arming (PX4's SITL ships with it off), must bring the vehicle back and land it.
+    Seen from PX4's own telemetry once the runner and its simulator are gone."""
+    from pymavlink import mavutil
+
+    out = tmp_path / "killed"
+    flags = ["--px4", GCS_STREAM, "--camera-pitch", "-30", "--steps", "30", "--policy", "orbit"]
+    proc = subprocess.Popen(
+        curiosity_command("fly", "--sitl", *flags, "--out", str(out)),
+        stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env(),
+    )  # fmt: skip
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:  # bounded by PX4's takeoff and transit
+            if "orbit begins" in line:
+                break
+            assert "Traceback" not in line, line
+        else:
+            raise AssertionError("the flight ended before its orbit began")
+        time.sleep(3.0)  # mid-orbit
+        proc.kill()
+        assert proc.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    time.sleep(1.0)  # the simulator, which held the ground-station port, died with the runner
+    conn = mavutil.mavlink_connection(GCS_STREAM)
+    try:
+        assert _px4_state(conn) == (True, mavutil.mavlink.MAV_LANDED_STATE_IN_AIR)
+        deadline = time.monotonic() + 240  # link-loss delay, return, descent: a bound
+        state = None
+        while time.monotonic() < deadline:
+            state = _px4_state(conn)
+            if state == (False, mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND):
+                break
+        assert state == (False, mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND)
+    finally:
+        conn.close()
