@@ -3,9 +3,11 @@
 ``curiosity fly --sitl --px4`` replaces the project's kinematic vehicle by PX4: the simulated
 camera renders from the pose PX4 reports, the simulated operator answers from the truth of
 those frames, and the runner flies PX4 through MAVSDK like any vehicle. Once with PX4's gimbal
-module (the runner must take control of the gimbal manager before PX4 accepts angles), once on
-the stock airframe, which has no gimbal at all. PX4 runs at 1x real time, so these are the
-slowest tests of the suite (about 2 minutes a flight).
+module (the runner must take control of the gimbal manager before PX4 accepts angles), then on
+the stock airframe, which has no gimbal at all: refusals before arming (geofence, no way to
+point the camera), a fixed-camera flight, and flights ended mid-orbit by Ctrl-C and by SIGKILL.
+PX4 runs at 1x real time, so these are the slowest tests of the suite (about 2 minutes a
+flight, 9 minutes in all).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import os
 import shutil
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -112,6 +115,10 @@ def test_the_whole_loop_on_px4_with_its_gimbal(tmp_path: Path, px4: Any) -> None
 def test_px4_without_a_gimbal_needs_a_fixed_camera_pitch(
     tmp_path: Path, px4: Any, capsys: pytest.CaptureFixture
 ) -> None:
+    status, fenced = _fly(tmp_path / "fence", "--max-radius", "100", "--camera-pitch", "-30")
+    assert status == 3 and "geofence" in capsys.readouterr().out  # the far points: 132 m
+    assert fenced["steps"] == 0 and fenced["visited"] == []
+
     started = time.monotonic()
     status, refused = _fly(tmp_path / "refused", "--steps", "2", "--policy", "orbit")
     assert status == 3 and "no gimbal manager answered" in capsys.readouterr().out
@@ -146,36 +153,48 @@ def _px4_state(conn: Any) -> tuple[bool, int] | None:
 
 
 @pytest.mark.parametrize("px4", [False], indirect=True)
-def test_a_runner_killed_mid_orbit_leaves_px4_to_come_home(tmp_path: Path, px4: Any) -> None:
-    """SIGKILL cannot be handled: PX4's data-link-loss failsafe, which the runner turned on
-    before arming (PX4's SITL ships with it off), must bring the vehicle back and land it.
-    Seen from PX4's own telemetry once the runner and its simulator are gone."""
+@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
+def test_a_flight_ended_mid_orbit_leaves_px4_landed(tmp_path: Path, px4: Any, how: str) -> None:
+    """Ctrl-C: the runner brings PX4 home itself and exits 130. SIGKILL cannot be handled:
+    PX4's data-link-loss failsafe, which the runner turned on before arming (PX4's SITL ships
+    with it off), must bring the vehicle back. Either way PX4's own telemetry, read once the
+    runner and its simulator are gone, ends landed and disarmed."""
     from pymavlink import mavutil
 
-    out = tmp_path / "killed"
+    out = tmp_path / how
     flags = ["--px4", GCS_STREAM, "--camera-pitch", "-30", "--steps", "30", "--policy", "orbit"]
     proc = subprocess.Popen(
         curiosity_command("fly", "--sitl", *flags, "--out", str(out)),
         stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env(),
     )  # fmt: skip
-    try:
+    lines: list[str] = []
+    begun = threading.Event()
+
+    def drain() -> None:  # the runner must never block on a full pipe
         assert proc.stderr is not None
-        for line in proc.stderr:  # bounded by PX4's takeoff and transit
+        for line in proc.stderr:
+            lines.append(line)
             if "orbit begins" in line:
-                break
-            assert "Traceback" not in line, line
-        else:
-            raise AssertionError("the flight ended before its orbit began")
+                begun.set()
+
+    threading.Thread(target=drain, daemon=True).start()
+    try:
+        assert begun.wait(timeout=180), lines[-5:]  # PX4's takeoff and transit: a bound
         time.sleep(3.0)  # mid-orbit
-        proc.kill()
-        assert proc.wait(timeout=10) == -signal.SIGKILL
+        proc.send_signal(signal.Signals[how])
+        status = proc.wait(timeout=240)
     finally:
         if proc.poll() is None:
             proc.kill()
-    time.sleep(1.0)  # the simulator, which held the ground-station port, died with the runner
+    assert status == (130 if how == "SIGINT" else -signal.SIGKILL)
+    assert not any("Traceback" in line for line in lines)
     conn = mavutil.mavlink_connection(GCS_STREAM)
     try:
-        assert _px4_state(conn) == (True, mavutil.mavlink.MAV_LANDED_STATE_IN_AIR)
+        if how == "SIGKILL":  # left in the air: PX4 alone must come home
+            assert _px4_state(conn) == (True, mavutil.mavlink.MAV_LANDED_STATE_IN_AIR)
+        else:
+            summary = json.loads((out / "summary.json").read_text())
+            assert summary["safe_state"] == "returned and landed" and summary["signals"] == [how]
         deadline = time.monotonic() + 240  # link-loss delay, return, descent: a bound
         state = None
         while time.monotonic() < deadline:
