@@ -43,6 +43,8 @@ PARAMS = {
 INT_PARAMS = {"NAV_DLL_ACT": 2}
 """PX4 integer parameters served read-only: the link-loss action is Return (2), which the
 built-in failsafe does (Hold, then RTL). Sent bytewise, as PX4 sends its INT32 parameters."""
+PARAM_NAMES = (*PARAMS, *INT_PARAMS)
+"""Every parameter served, in index order (PARAM_VALUE's count and index, PARAM_REQUEST_*)."""
 SENSORS = (
     M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
     | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
@@ -237,16 +239,12 @@ class MavlinkVehicle:
                 setattr(self.vehicle, PARAMS[name], float(msg.param_value))
             self._param_value(name)
         elif kind == "PARAM_REQUEST_READ":
-            i, names = msg.param_index, list(PARAMS)
+            i, names = msg.param_index, PARAM_NAMES
             self._param_value(names[i] if 0 <= i < len(names) else msg.param_id.rstrip("\x00"))
         elif kind == "PARAM_REQUEST_LIST":
-            for name in PARAMS:
+            for name in PARAM_NAMES:
                 self._param_value(name)
-        elif (
-            kind == "GIMBAL_MANAGER_SET_ATTITUDE"
-            and self.has_gimbal
-            and all(map(math.isfinite, msg.q))
-        ):
+        elif kind == "GIMBAL_MANAGER_SET_ATTITUDE" and all(map(math.isfinite, msg.q)):
             w, x, y, z = msg.q
             pitch = math.degrees(math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x)))))
             yaw = math.degrees(math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
@@ -255,18 +253,16 @@ class MavlinkVehicle:
 
     def _param_value(self, name: str) -> None:
         """Echo a parameter; an unknown one gets no answer, as PX4 does."""
-        if name in INT_PARAMS:
-            bits = struct.unpack("<f", struct.pack("<i", INT_PARAMS[name]))[0]
-            count, index = len(PARAMS) + len(INT_PARAMS), len(PARAMS) + list(INT_PARAMS).index(name)
-            self._mav.param_value_send(name.encode(), bits, M.MAV_PARAM_TYPE_INT32, count, index)
-            return
-        if name not in PARAMS:
+        if name not in PARAM_NAMES:
             log.info("unknown parameter %r", name)
             return
-        value, index = float(getattr(self.vehicle, PARAMS[name])), list(PARAMS).index(name)
-        self._mav.param_value_send(
-            name.encode(), value, M.MAV_PARAM_TYPE_REAL32, len(PARAMS), index
-        )
+        if name in INT_PARAMS:
+            value = struct.unpack("<f", struct.pack("<i", INT_PARAMS[name]))[0]
+            kind = M.MAV_PARAM_TYPE_INT32
+        else:
+            value, kind = float(getattr(self.vehicle, PARAMS[name])), M.MAV_PARAM_TYPE_REAL32
+        index = PARAM_NAMES.index(name)
+        self._mav.param_value_send(name.encode(), value, kind, len(PARAM_NAMES), index)
 
     def _command(self, msg: Any) -> None:
         if msg.command in GIMBAL_COMMANDS and not self.has_gimbal:

@@ -48,11 +48,8 @@ class AutopilotPoseSource:
 
     def __init__(self, url: str, fixed_pitch_deg: float | None = None) -> None:
         self.url = url
-        self.fixed_pitch_deg = fixed_pitch_deg
         self.home: tuple[float, float, float] | None = None
         """Geodetic home (lat, lon, alt AMSL) once the autopilot has reported it."""
-        self.mount_seen = False
-        """Whether the autopilot reports a camera mount (a gimbal it manages)."""
         self._lock = threading.Lock()
         self._position: tuple[float, float, float] | None = None
         self._yaw_deg = 0.0
@@ -61,17 +58,17 @@ class AutopilotPoseSource:
         self._conn: Any = mavutil.mavlink_connection(url, source_system=254)
         self._thread = threading.Thread(target=self._run, name="autopilot-pose", daemon=True)
 
-    def start(self, timeout_s: float = 60.0) -> AutopilotPoseSource:
-        """Start listening; returns once home and a position are known (else TimeoutError)."""
+    def start(self, timeout_s: float = 60.0) -> tuple[float, float, float]:
+        """Start listening; returns home once it and a position are known (else TimeoutError)."""
         self._thread.start()
         deadline = time.monotonic() + timeout_s
-        while self.home is None or self._position is None:
+        while (home := self.home) is None or self._position is None:
             if time.monotonic() > deadline:
                 self.stop()
                 raise TimeoutError(f"no home position from the autopilot on {self.url}")
             time.sleep(0.05)
-        log.info("autopilot on %s: home %s", self.url, self.home)
-        return self
+        log.info("autopilot on %s: home %s", self.url, home)
+        return home
 
     def stop(self) -> None:
         self._stop.set()
@@ -108,7 +105,6 @@ class AutopilotPoseSource:
                 # MAVLink's pitch is positive up, the camera's negative down: the same sign.
                 yaw = msg.yaw if math.isfinite(msg.yaw) else 0.0
                 self._mount = (float(msg.pitch), float(yaw))
-                self.mount_seen = True
             elif kind == "HOME_POSITION":
                 self.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1e3)
 

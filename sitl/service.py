@@ -125,7 +125,7 @@ class SitlService:
             pose_source, self.mavlink_url = self.vehicle.pose, self.vehicle.connection_url
         else:
             self.autopilot = AutopilotPoseSource(config.px4, config.fixed_camera_pitch_deg)
-            self.home = self.autopilot.start(config.px4_timeout_s).home or (0.0, 0.0, 0.0)
+            self.home = self.autopilot.start(config.px4_timeout_s)
             lat, lon, _ = pymap3d.enu2geodetic(0.0, config.home_offset_m, 0.0, *self.home)
             self.subject = (float(lat), float(lon), self.home[2])  # flat ground at home's height
             pose_source, self.mavlink_url = self.autopilot.pose, config.px4_api
