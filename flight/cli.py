@@ -19,12 +19,14 @@ from typing import Any
 from agent.idle import IdleConfig
 from flight.configs import MissionConfig
 from flight.console_cli import add_broker_login_arguments, operator_login
+from flight.resume import ResumeError, load_progress, merge_arguments, save_arguments
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
-    orbit_fence_mount,
+    on_sitl_clock,
     sitl_endpoints,
     sitl_process_config,
+    vehicle_configs,
 )
 from orbit.cli_args import add_config_flags, config_error, given_values, host_port, positive_int
 
@@ -96,7 +98,14 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
         f"(0: fly every step; default {IdleConfig().moves} for --policy agent, 0 for others)",
     )
     p.add_argument("--eval-space", type=Path, default=None, help="exploration space for AP")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--out", type=Path, help="output directory (required unless --resume)")
+    p.add_argument(
+        "--resume",
+        type=Path,
+        metavar="DIR",
+        help="continue the interrupted flight in DIR (its --out): same options, unless given "
+        "again, the trainee and the answers so far, at the view it reached",
+    )
 
 
 def mission_config(args: argparse.Namespace, **overrides: Any) -> MissionConfig:
@@ -121,7 +130,8 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> MissionConfig:
         eval_space=args.eval_space,
         mission_id=mission_id,
         idle=None if args.stop_when_idle is None else IdleConfig(moves=args.stop_when_idle),
-        **orbit_fence_mount(args),
+        resume=args.resume is not None,
+        **vehicle_configs(args),
         **given_values(args, MISSION_FLAGS),
     )
     values.update(overrides)
@@ -129,8 +139,12 @@ def mission_config(args: argparse.Namespace, **overrides: Any) -> MissionConfig:
 
 
 def sitl_mission_config(args: argparse.Namespace, info: dict, **overrides: Any) -> Any:
-    """The mission against a running ``curiosity sitl``."""
-    return mission_config(args, **sitl_endpoints(info), eval_space=Path(info["space"]), **overrides)
+    """The mission against a running ``curiosity sitl``: its endpoints, its exploration space,
+    and arcs flown on its clock."""
+    config = mission_config(
+        args, **sitl_endpoints(info), eval_space=Path(info["space"]), **overrides
+    )
+    return on_sitl_clock(config, info)
 
 
 def fly(config: Any) -> dict[str, Any]:
@@ -195,8 +209,17 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from flight.camera import CameraTimeout, StreamError
     from flight.geofence import GeofenceError
     from flight.operator import OperatorError
-    from flight.vehicle_link import LinkError, MountError
+    from flight.preflight import MountError
+    from flight.vehicle_link import AutopilotTookOver, LinkError
 
+    if args.resume is not None:
+        try:
+            merge_arguments(args, args.resume)
+            load_progress(args.resume)
+        except ResumeError as exc:
+            parser.error(f"--resume: {exc}")
+    elif args.out is None:
+        parser.error("--out DIR is required (or --resume DIR)")
     check_fly_arguments(args, parser)
     if not args.sitl:
         missing = [n for n in ("connect", "subject", "camera") if getattr(args, n) is None]
@@ -206,18 +229,25 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             parser.error("--console without --sitl needs --mqtt (the broker to serve)")
     if args.console is not None and not 0 <= args.console <= 65535:
         parser.error(f"--console must be a port number, got {args.console}")
+    args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
+    args.out.mkdir(parents=True, exist_ok=True)
+    save_arguments(args.out, args)
     try:
         if args.sitl:
             summary = fly_sitl(args)
         else:
-            args.mission_id = args.mission_id or uuid.uuid4().hex[:12]
             config = mission_config(args)
             with serving_console(args, *(args.mqtt or ("", 0))):
                 summary = fly(config)
+    except ResumeError as exc:
+        parser.error(f"--resume: {exc}")
     except (GeofenceError, MountError) as exc:  # refused before arming
         log.error("%s", exc)
         print(f"refused: {exc}")
         return 3
+    except AutopilotTookOver as exc:  # its failsafe (battery, geofence) or a pilot
+        log.error("%s: the orbit ended (vehicle %s)", exc, _safe_state(args))
+        return 7
     except LinkError as exc:
         log.error("vehicle link failed: %s", exc)
         return 4

@@ -13,7 +13,8 @@ from typing import TYPE_CHECKING
 
 from agent.idle import IdleConfig
 from flight.geofence import Geofence
-from flight.vehicle_link import LinkConfig, MountConfig
+from flight.preflight import MountConfig
+from flight.vehicle_link import LinkConfig
 from orbit.geometry import OrbitConfig
 
 if TYPE_CHECKING:
@@ -61,6 +62,8 @@ class MissionConfig:
     """How the camera is pointed: a gimbal found and driven, or a fixed camera."""
     frame_timeout_s: float = 5.0
     """Seconds the camera may stall (no new frame) before the orbit ends: the grace period."""
+    resume: bool = False
+    """Continue the interrupted flight whose progress is in ``out`` (flight.resume)."""
     mission_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
 
     def __post_init__(self) -> None:

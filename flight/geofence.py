@@ -49,6 +49,11 @@ class Geofence:
             )
 
 
+def heading_error_deg(a: float, b: float) -> float:
+    """The angle between two compass headings, in [0, 180]."""
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
 @dataclass(frozen=True)
 class Waypoint:
     """One orbit point as a goto target."""
@@ -94,6 +99,24 @@ class GeoOrbit:
         """Compass heading from (lat, lon) to the subject."""
         e, n, _ = self.to_enu(lat, lon, self.subject_alt_amsl)
         return math.degrees(math.atan2(-e, -n)) % 360.0
+
+    def where(
+        self, view: int, lat: float, lon: float, alt: float, heading_deg: float
+    ) -> dict[str, float]:
+        """A vehicle pose at ``view`` in the subject's frame: radius, height, heading error
+        (to the subject's bearing) and distance to the view's orbit point."""
+        e, n, u = self.to_enu(lat, lon, alt)
+        bearing = self.bearing_to_subject_deg(lat, lon)
+        return {
+            "view": view,
+            "east_m": float(e),
+            "north_m": float(n),
+            "radius_m": float(math.hypot(e, n)),
+            "height_m": float(u),
+            "heading_deg": heading_deg,
+            "heading_error_deg": heading_error_deg(heading_deg, bearing),
+            "distance_m": float(math.dist((e, n, u), self.enu(view))),
+        }
 
 
 def check_geofence(orbit: GeoOrbit, home: tuple[float, float, float], fence: Geofence) -> None:

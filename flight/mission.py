@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import resource
 import signal
 import time
@@ -32,10 +31,13 @@ from flight import recording
 from flight.annotations import AnnotationLog
 from flight.camera import CameraSource, CameraTimeout, Frame, StreamError, camera_source
 from flight.configs import MissionConfig
-from flight.geofence import GeoOrbit, check_geofence
+from flight.geofence import GeoOrbit
 from flight.operator import OperatorChannel, OperatorError, OperatorTimeout
+from flight.orbit_moves import Mover, orbit_moves
+from flight.preflight import prepare
+from flight.resume import apply_progress, load_progress, recording_name, save_progress
 from flight.runtime import Timings, interrupts
-from flight.vehicle_link import LinkLost, Pose, VehicleLink, heading_error_deg
+from flight.vehicle_link import LinkLost, Pose, VehicleLink
 from orbit.coco import read_space
 from orbit.durable import write_json_atomic
 from orbit.space import AGENT_SIZE, ExplorationSpace
@@ -96,6 +98,11 @@ class Mission:
         self.timings = Timings()
         self.actions: list[str] = []
         self.visited: list[dict[str, float]] = []
+        """Where each move arrived (its gate), in the subject's frame."""
+        self.framed: list[dict[str, float]] = []
+        """Where the vehicle was when each step's frame was taken."""
+        self.mover: Mover | None = None
+        self.orbit_moves: str | None = None  # "arc" or "goto", once flying the orbit
         self.faults: list[str] = []
         self.requests = self.accepted = self.training_rounds = 0
         self.ap: float | None = None
@@ -103,6 +110,8 @@ class Mission:
         self.safe_state = "not flown"
         self.camera_mount: str | None = None  # how the camera is pointed, once known
         self.link_loss_failsafe: str | None = None  # what the autopilot does if we vanish
+        self.autopilot_fence: str | None = None  # the geofence's copy on the autopilot
+        self.autopilot_messages: list[str] = []  # its warnings (STATUSTEXT), e.g. battery
         self.interrupted = False
         self.signals: list[str] = []
         """The signals received, in order (the first ends the orbit; see :meth:`run`)."""
@@ -123,25 +132,21 @@ class Mission:
         """All operator replies the channel refused."""
         self.rec: Any = None
         self.annotations: AnnotationLog | None = None
+        self.resumed_at: int | None = None
+        """The step a resumed flight (``config.resume``) continued from."""
+        if config.resume:
+            apply_progress(self, load_progress(config.out))
 
     # --- helpers ---
 
+    def _where(self, step: int, view: int, pose: Pose) -> dict[str, float]:
+        """The vehicle at ``view`` (see GeoOrbit.where), for the summary."""
+        where = self.geo.where(view, pose.lat_deg, pose.lon_deg, pose.alt_amsl_m, pose.heading_deg)
+        return {"step": step, **where}
+
     def _arrived(self, step: int, view: int, pose: Pose) -> None:
-        """Record where the vehicle reached ``view``, in the subject's frame."""
-        e, n, u = self.geo.to_enu(pose.lat_deg, pose.lon_deg, pose.alt_amsl_m)
-        bearing = self.geo.bearing_to_subject_deg(pose.lat_deg, pose.lon_deg)
-        self.visited.append(
-            {
-                "step": step,
-                "view": view,
-                "east_m": float(e),
-                "north_m": float(n),
-                "radius_m": float(math.hypot(e, n)),
-                "height_m": float(u),
-                "heading_deg": pose.heading_deg,
-                "heading_error_deg": heading_error_deg(pose.heading_deg, bearing),
-            }
-        )
+        """Record where the vehicle reached ``view``."""
+        self.visited.append(self._where(step, view, pose))
 
     async def _train(self, image: np.ndarray, box: np.ndarray | None) -> None:
         """A stay's or a move's training round on the tracked box, in a worker thread."""
@@ -200,14 +205,14 @@ class Mission:
             await asyncio.to_thread(self.rules.answer, frame.image, frame.image, answer.box)
         self.training_rounds += 1
 
-    async def _move(self, link: VehicleLink, step: int, plan: StepPlan, frame: Frame) -> None:
+    async def _move(self, step: int, plan: StepPlan, frame: Frame) -> None:
         """Fly to the neighbouring view; the view being left trains meanwhile, if tracked."""
-        wp = self.geo.waypoint(plan.next_view)
+        assert self.mover is not None
         async with asyncio.TaskGroup() as tg:
             if plan.box is not None:
                 tg.create_task(self._train(frame.image, plan.box))
             with self.timings.phase("moving"):
-                pose = await link.goto_and_wait(wp)
+                pose = await self.mover.move_to(plan.next_view)
         self._arrived(step, plan.next_view, pose)
 
     async def _step(
@@ -236,13 +241,16 @@ class Mission:
         if plan.asks:
             await self._ask(channel, step, frame)
         elif plan.moves:
-            await self._move(link, step, plan, frame)
+            await self._move(step, plan, frame)
         elif plan.box is not None:
             await self._train(frame.image, plan.box)
         if self.training_rounds > trained_before:
             await self._evaluate()
         with t.phase("frame_grab"):
+            assert self.mover is not None
+            await self.mover.on_station(plan.next_view)
             nxt = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
+        self.framed.append(self._where(step + 1, plan.next_view, link.fresh_pose()))
         with t.phase("tracker"):
             self.rules.finish(plan, nxt.image)
         with t.phase("logging"):
@@ -283,10 +291,8 @@ class Mission:
     async def _fly(self, link: VehicleLink, channel: OperatorChannel | None) -> None:
         cfg = self.config
         home = await link.wait_healthy()
-        check_geofence(self.geo, home, cfg.fence)
-        self.camera_mount = await link.prepare_camera(cfg.mount)
-        log.info("camera: %s", self.camera_mount)
-        self.link_loss_failsafe = await link.ensure_link_loss_return()
+        prepared = await prepare(link, self.geo, home, cfg.fence, cfg.mount)
+        self.camera_mount, self.autopilot_fence, self.link_loss_failsafe = prepared
         recording.log_event(self.rec, 0, f"camera: {self.camera_mount}")
         async with camera_source(cfg.camera) as cam:
             first = await cam.frame(timeout=cfg.frame_timeout_s)  # pre-flight: it streams
@@ -298,25 +304,38 @@ class Mission:
             self._arrived(-1, self.rules.view, pose)
             await self._evaluate()
             frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
-            log.info("orbit begins at view %d: %d steps", self.rules.view, cfg.steps)
-            idle = IdleWatch(self.idle_config)
-            for step in range(cfg.steps):
-                if self.interrupted:  # the cancellation was swallowed on its way: end here
-                    raise asyncio.CancelledError("Ctrl-C")
-                self._prev_view, self._prev_tracked = self.rules.view, self.rules.tracked
-                frame = await self._step(link, cam, channel, step, frame)
-                if idle.update(self._action, self._prev_tracked is not None):
-                    self.idle_at = step
-                    text = (
-                        f"idle: {self.idle_config.moves} back-and-forth moves with nothing "
-                        f"tracked; ending the orbit after step {step} of {cfg.steps}"
-                    )
-                    log.info(text)
-                    recording.log_event(self.rec, step, text)
-                    break
+            self.framed.append(self._where(0, self.rules.view, link.fresh_pose()))
+            async with orbit_moves(link, self.geo, self.rules.view, cfg.link.arc) as mover:
+                self.mover, self.orbit_moves = mover, mover.moves
+                recording.log_event(self.rec, 0, f"orbit moves: {mover.moves}")
+                log.info("orbit begins at view %d: %d steps", self.rules.view, cfg.steps)
+                await self._orbit(link, cam, channel, frame)
         self.safe_state = "mission complete"
         await link.return_and_land()
         self.safe_state = "returned and landed"
+
+    async def _orbit(
+        self, link: VehicleLink, cam: CameraSource, channel: OperatorChannel | None, frame: Frame
+    ) -> None:
+        """The agent's steps, until the budget is spent or the policy is idle."""
+        cfg = self.config
+        idle = IdleWatch(self.idle_config)
+        for step in range(self.completed_steps, cfg.steps):
+            if self.interrupted:  # the cancellation was swallowed on its way: end here
+                raise asyncio.CancelledError("Ctrl-C")
+            self._prev_view, self._prev_tracked = self.rules.view, self.rules.tracked
+            frame = await self._step(link, cam, channel, step, frame)
+            with self.timings.phase("progress"):
+                await asyncio.to_thread(save_progress, self)
+            if idle.update(self._action, self._prev_tracked is not None):
+                self.idle_at = step
+                text = (
+                    f"idle: {self.idle_config.moves} back-and-forth moves with nothing "
+                    f"tracked; ending the orbit after step {step} of {cfg.steps}"
+                )
+                log.info(text)
+                recording.log_event(self.rec, step, text)
+                return
 
     async def _with_link(self, channel: OperatorChannel | None) -> None:
         link = VehicleLink(self.config.connect, self.config.link)
@@ -340,15 +359,19 @@ class Mission:
                 try:
                     if self.safe_state != "returned and landed":
                         self.safe_state = "returning"
-                        self.safe_state = await self._make_safe(link)
+                        took_over = any(f.startswith("AutopilotTookOver") for f in self.faults)
+                        self.safe_state = await self._make_safe(link, took_over)
                 finally:
                     landed = getattr(link.landed, "name", None)
                     self.final = {"armed": link.armed, "landed": landed}
+                    self.autopilot_messages = list(link.messages)
                     watcher.cancel()
 
-    async def _make_safe(self, link: VehicleLink) -> str:
+    async def _make_safe(self, link: VehicleLink, defer: bool) -> str:
         """The vehicle home and landed; only a third signal (``abandoned``) cuts it short."""
-        making_safe = asyncio.ensure_future(link.make_safe())
+        if self.abandoned:  # it came before the return began (while leaving offboard, say)
+            return ABANDONED
+        making_safe = asyncio.ensure_future(link.make_safe(defer))
         try:
             return await asyncio.shield(making_safe)
         except asyncio.CancelledError:
@@ -395,7 +418,8 @@ class Mission:
     async def _run(self) -> dict[str, Any]:
         cfg = self.config
         cfg.out.mkdir(parents=True, exist_ok=True)
-        self.rec = recording.open_recording(cfg.out, cfg.mission_id)
+        name = recording_name(cfg.out) if cfg.resume else "flight.rrd"
+        self.rec = recording.open_recording(cfg.out, cfg.mission_id, name)
         self.annotations = AnnotationLog(cfg.out)  # DIR/annotations/
         ring = [self.geo.enu(v) for v in range(cfg.orbit.n_views)]
         recording.log_orbit(self.rec, ring, [0.0, 0.0, 0.0])
@@ -425,6 +449,7 @@ class Mission:
             "policy": self.config.policy,
             "steps": self.completed_steps,
             "steps_planned": self.config.steps,
+            "resumed_at": self.resumed_at,
             "idle_at": self.idle_at,
             "actions": self.actions,
             "interactions": self.requests,
@@ -436,11 +461,15 @@ class Mission:
             "boxed_views": sorted(self.rules.boxed),
             "ap": self.ap_history,
             "visited": self.visited,
+            "framed": self.framed,
+            "orbit_moves": self.orbit_moves,
             "timings": self.timings.summary(),
             "faults": self.faults,
             "safe_state": self.safe_state,
             "camera_mount": self.camera_mount,
             "link_loss_failsafe": self.link_loss_failsafe,
+            "autopilot_fence": self.autopilot_fence,
+            "autopilot_messages": self.autopilot_messages,
             "signals": self.signals,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "final": self.final,

@@ -105,15 +105,17 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
-def open_recording(directory: str | Path, mission_id: str) -> rr.RecordingStream:
-    """A recording of mission ``mission_id`` saved to ``directory/flight.rrd`` (created).
+def open_recording(
+    directory: str | Path, mission_id: str, name: str = "flight.rrd"
+) -> rr.RecordingStream:
+    """A recording of mission ``mission_id`` saved to ``directory/name`` (created).
 
     ``mission_id`` becomes the recording id, so recordings of the same mission merge in the viewer.
     """
     path = Path(directory)
     path.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("curiosity", recording_id=mission_id)
-    rec.save(path / "flight.rrd", default_blueprint=blueprint())
+    rec.save(path / name, default_blueprint=blueprint())
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # ENU: x east, z up
     rec.log(
         f"{VEHICLE}/body",
@@ -125,7 +127,7 @@ def open_recording(directory: str | Path, mission_id: str) -> rr.RecordingStream
         rr.Arrows3D(vectors=[[4.0, 0.0, 0.0]], colors=[(255, 80, 80)]),
         static=True,
     )
-    log.info("recording mission %s to %s", mission_id, path / "flight.rrd")
+    log.info("recording mission %s to %s", mission_id, path / name)
     return rec
 
 

@@ -36,8 +36,10 @@ import numpy as np
 
 from flight.camera import CameraSource, Frame, camera_source
 from flight.configs import SurveyConfig
-from flight.geofence import GeoOrbit, Waypoint, check_geofence
-from flight.vehicle_link import Pose, VehicleLink, heading_error_deg
+from flight.geofence import GeoOrbit, Waypoint, heading_error_deg
+from flight.orbit_moves import Mover, orbit_moves
+from flight.preflight import prepare
+from flight.vehicle_link import AutopilotTookOver, Pose, VehicleLink
 from orbit.coco import ANNOTATIONS, write_space
 from orbit.durable import write_json_atomic
 from orbit.space import ExplorationSpace
@@ -68,6 +70,8 @@ class _Survey:
         self.faults: list[str] = []
         self.safe_state = "not flown"
         self.camera_mount: str | None = None  # how the camera is pointed, once known
+        self.orbit_moves: str | None = None  # "arc" or "goto", once flying the orbit
+        self.autopilot_fence: str | None = None  # the geofence's copy on the autopilot
         self.link_loss_failsafe: str | None = None  # what the autopilot does if we vanish
         self.final: dict[str, Any] | None = None
         self.home: tuple[float, float, float] | None = None
@@ -96,7 +100,7 @@ class _Survey:
             },
         }
 
-    async def _capture(self, link: VehicleLink, cam: CameraSource, view: int) -> None:
+    async def _capture(self, link: VehicleLink, mover: Mover, cam: CameraSource, view: int) -> None:
         """Fly to ``view`` and keep the first frame received after the vehicle settled there.
 
         Only a frame that arrived after the settle is taken: one already buffered may have been
@@ -104,7 +108,7 @@ class _Survey:
         replayed from the recording."""
         cfg = self.config
         wp = self.geo.waypoint(view)
-        await link.goto_and_wait(wp)
+        await mover.stopped_at(view)
         await link.set_gimbal_pitch(cfg.orbit.gimbal_pitch_deg)
         await asyncio.sleep(cfg.settle_s)
         frame = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
@@ -185,17 +189,18 @@ class _Survey:
     async def _fly(self, link: VehicleLink) -> None:
         cfg = self.config
         self.home = await link.wait_healthy()
-        check_geofence(self.geo, self.home, cfg.fence)
-        self.camera_mount = await link.prepare_camera(cfg.mount)
-        log.info("camera: %s", self.camera_mount)
-        self.link_loss_failsafe = await link.ensure_link_loss_return()
+        prepared = await prepare(link, self.geo, self.home, cfg.fence, cfg.mount)
+        self.camera_mount, self.autopilot_fence, self.link_loss_failsafe = prepared
         async with camera_source(cfg.camera) as cam:
             first = await cam.frame(timeout=cfg.frame_timeout_s)  # pre-flight: it streams
             log.info("camera %s streams %dx%d", cfg.camera, *first.image.shape[1::-1])
             await link.arm_and_takeoff()
             await link.set_gimbal_pitch(cfg.orbit.gimbal_pitch_deg)
-            for view in range(cfg.orbit.n_views):
-                await self._capture(link, cam, view)
+            await link.goto_and_wait(self.geo.waypoint(0))  # transit to the first view
+            async with orbit_moves(link, self.geo, 0, cfg.link.arc) as mover:
+                self.orbit_moves = mover.moves
+                for view in range(cfg.orbit.n_views):
+                    await self._capture(link, mover, cam, view)
         self.write_scene()
         self.safe_state = "survey complete"
         await link.return_and_land()
@@ -208,11 +213,15 @@ class _Survey:
             # A plain task, not a TaskGroup: the survey's own exceptions then reach the caller
             # unwrapped, and a dead telemetry stream still shows as LinkLost in every wait.
             watcher = asyncio.create_task(link.watch(), name="telemetry")
+            took_over = False
             try:
                 await self._fly(link)
+            except AutopilotTookOver:
+                took_over = True
+                raise
             finally:
                 if self.safe_state != "returned and landed":
-                    self.safe_state = await asyncio.shield(link.make_safe())
+                    self.safe_state = await asyncio.shield(link.make_safe(took_over))
                 self.final = {"armed": link.armed, "landed": getattr(link.landed, "name", None)}
                 watcher.cancel()
                 with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -229,6 +238,8 @@ class _Survey:
             "faults": self.faults,
             "safe_state": self.safe_state,
             "camera_mount": self.camera_mount,
+            "orbit_moves": self.orbit_moves,
+            "autopilot_fence": self.autopilot_fence,
             "link_loss_failsafe": self.link_loss_failsafe,
             "final": self.final,
         }

@@ -18,9 +18,10 @@ from flight.configs import SurveyConfig
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
-    orbit_fence_mount,
+    on_sitl_clock,
     sitl_endpoints,
     sitl_process_config,
+    vehicle_configs,
 )
 from orbit.cli_args import add_config_flags, config_error, given_values
 
@@ -51,7 +52,7 @@ def survey_config(args: argparse.Namespace, **overrides: Any) -> SurveyConfig:
         camera=args.camera,
         subject=args.subject,
         out=args.out,
-        **orbit_fence_mount(args),
+        **vehicle_configs(args),
         **given_values(args, SURVEY_FLAGS),
     )
     values.update(overrides)
@@ -60,7 +61,7 @@ def survey_config(args: argparse.Namespace, **overrides: Any) -> SurveyConfig:
 
 def sitl_survey_config(args: argparse.Namespace, info: dict, **overrides: Any) -> Any:
     """The survey of a running ``curiosity sitl``."""
-    return survey_config(args, **sitl_endpoints(info), **overrides)
+    return on_sitl_clock(survey_config(args, **sitl_endpoints(info), **overrides), info)
 
 
 def survey_sitl(args: argparse.Namespace) -> dict[str, Any]:
@@ -80,8 +81,9 @@ def survey_sitl(args: argparse.Namespace) -> dict[str, Any]:
 def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from flight.camera import CameraTimeout, StreamError
     from flight.geofence import GeofenceError
+    from flight.preflight import MountError
     from flight.survey import SurveyError, survey
-    from flight.vehicle_link import LinkError, MountError
+    from flight.vehicle_link import LinkError
     from orbit.coco import ANNOTATIONS
 
     given = [n for n in ("connect", "subject", "camera") if getattr(args, n) is not None]

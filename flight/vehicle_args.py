@@ -4,11 +4,14 @@ camera, the orbit and the geofence), and the configs they describe."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from typing import Any
 
+from flight.arc import ArcConfig, on_sim_clock
 from flight.geofence import Geofence
+from flight.preflight import MountConfig
 from flight.sitl_process import SitlProcessConfig
-from flight.vehicle_link import MountConfig
+from flight.vehicle_link import LinkConfig
 from orbit.cli_args import add_config_flags, config_error, given_values, non_negative_int
 from orbit.geometry import OrbitConfig
 
@@ -21,6 +24,8 @@ FENCE_FLAGS = {"max_radius_m": "--max-radius", "max_altitude_m": "--max-altitude
 """Geofence fields, by the flags that set them."""
 MOUNT_FLAGS = {"fixed_pitch_deg": "--camera-pitch"}
 """MountConfig fields, by the flags that set them."""
+ARC_FLAGS = {"moves": "--moves", "speed_m_s": "--arc-speed", "accel_m_s2": "--arc-accel"}
+"""ArcConfig fields (how orbit moves are flown), by the flags that set them."""
 
 
 def subject(text: str) -> tuple[float, float, float]:
@@ -44,6 +49,7 @@ def add_vehicle_arguments(p: argparse.ArgumentParser, what: str) -> None:
     add_config_flags(p, OrbitConfig, ORBIT_FLAGS, flags=ORBIT_FLAGS)
     add_config_flags(p, Geofence, FENCE_FLAGS, flags=FENCE_FLAGS)
     add_config_flags(p, MountConfig, MOUNT_FLAGS, flags=MOUNT_FLAGS)
+    add_config_flags(p, ArcConfig, ARC_FLAGS, flags=ARC_FLAGS)
 
 
 def sitl_endpoints(info: dict) -> dict[str, Any]:
@@ -52,13 +58,22 @@ def sitl_endpoints(info: dict) -> dict[str, Any]:
     return {"connect": info["mavlink"], "camera": info["camera"], "subject": tuple(info["subject"])}
 
 
-def orbit_fence_mount(args: argparse.Namespace) -> dict[str, Any]:
-    """The orbit (--standoff, --elevation), the geofence (--max-radius, --max-altitude) and the
-    camera mount (--camera-pitch)."""
+def on_sitl_clock(config: Any, info: dict) -> Any:
+    """A mission or survey config whose arcs are flown on the clock of the ``curiosity sitl``
+    that printed ``info`` (the setpoints stream in wall time; a kinematic vehicle at 8x must
+    get 8x faster arcs to fly them as a real one flies them in real time)."""
+    arc = on_sim_clock(config.link.arc, float(info.get("clock_rate", 1.0)))
+    return dataclasses.replace(config, link=dataclasses.replace(config.link, arc=arc))
+
+
+def vehicle_configs(args: argparse.Namespace) -> dict[str, Any]:
+    """The orbit (--standoff, --elevation), the geofence (--max-radius, --max-altitude), the
+    camera mount (--camera-pitch) and the link with its orbit moves (--moves, --arc-*)."""
     return {
         "orbit": OrbitConfig(**given_values(args, ORBIT_FLAGS)),
         "fence": Geofence(**given_values(args, FENCE_FLAGS)),
         "mount": MountConfig(**given_values(args, MOUNT_FLAGS)),
+        "link": LinkConfig(arc=ArcConfig(**given_values(args, ARC_FLAGS))),
     }
 
 
@@ -77,6 +92,7 @@ def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentP
         (ORBIT_FLAGS, ORBIT_FLAGS, OrbitConfig),
         (FENCE_FLAGS, FENCE_FLAGS, Geofence),
         (MOUNT_FLAGS, MOUNT_FLAGS, MountConfig),
+        (ARC_FLAGS, ARC_FLAGS, ArcConfig),
         (SITL_FLAGS, None, SitlProcessConfig),
     ):
         try:
@@ -84,7 +100,7 @@ def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentP
         except ValueError as exc:
             config_error(parser, exc, names, flags)
     try:  # a fixed camera must look where the orbit does
-        configs = orbit_fence_mount(args)
+        configs = vehicle_configs(args)
         configs["mount"].check(configs["orbit"].gimbal_pitch_deg)
     except ValueError as exc:
         config_error(parser, exc, MOUNT_FLAGS, MOUNT_FLAGS)

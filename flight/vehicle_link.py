@@ -14,32 +14,41 @@ import logging
 import math
 import time
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import pymap3d
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.geofence import (
+    GeofenceAsync,
+)
 from mavsdk.asyncio.plugins.gimbal import (
-    ControlMode,
     GimbalAsync,
-    GimbalError,
     GimbalMode,
     SendMode,
 )
-from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
-from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import (
+    FlightMode,
+    LandedState,
+    StatusTextType,
+    TelemetryAsync,
+    TelemetryError,
+)
 
-from flight.geofence import Waypoint
+from flight.arc import ArcConfig
+from flight.geofence import Waypoint, heading_error_deg
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
-LINK_LOSS_PARAM = "NAV_DLL_ACT"
-"""PX4's action on losing the ground-station data link (0: none)."""
-LINK_LOSS_RETURN = 2
-"""``NAV_DLL_ACT`` value for Return mode."""
+MAX_MESSAGES = 50
+"""Autopilot STATUSTEXT warnings kept for the summary."""
+AUTOPILOT_RETURNS = (FlightMode.RETURN_TO_LAUNCH, FlightMode.LAND)
+"""Flight modes in which the autopilot is bringing the vehicle down by itself."""
 
 
 class LinkError(RuntimeError):
@@ -76,40 +85,15 @@ class LinkConfig:
     gimbal_probe_s: float = 10.0
     """How long to wait for a gimbal manager to announce itself before arming (MAVSDK lists
     PX4's about 5 s after connecting)."""
+    failsafe_grace_s: float = 15.0
+    """After the autopilot took over, how long to wait for its own return or landing before
+    the runner commands one."""
+    arc: ArcConfig = field(default_factory=ArcConfig)
+    """How orbit moves are flown: offboard arcs, or gotos (flight.orbit_moves)."""
 
 
-class MountError(RuntimeError):
-    """The camera cannot be pointed at the orbit's line of sight: refused before arming."""
-
-
-@dataclass(frozen=True)
-class MountConfig:
-    """How the camera is pointed: by a gimbal the runner drives, or fixed to the airframe."""
-
-    fixed_pitch_deg: float | None = None
-    """A fixed camera's pitch in degrees, negative down (no gimbal, or one the runner may not
-    drive); none: find the autopilot's gimbal manager, take control and drive it."""
-    tolerance_deg: float = 5.0
-    """How far a fixed camera's pitch may be from the orbit's line of sight (-elevation)."""
-
-    def __post_init__(self) -> None:
-        pitch = self.fixed_pitch_deg
-        if pitch is not None and not (math.isfinite(pitch) and -90.0 <= pitch <= 90.0):
-            raise ValueError(f"fixed_pitch_deg must be in [-90, 90], got {pitch}")
-        if not (math.isfinite(self.tolerance_deg) and self.tolerance_deg >= 0.0):
-            raise ValueError(f"tolerance_deg must be >= 0, got {self.tolerance_deg}")
-
-    def check(self, line_of_sight_deg: float) -> None:
-        """Refuse a fixed camera that would not look along the orbit's line of sight (the
-        gimbal pitch the orbit wants; yaw alone cannot make up a difference in pitch)."""
-        pitch = self.fixed_pitch_deg
-        if pitch is not None and abs(pitch - line_of_sight_deg) > self.tolerance_deg:
-            raise ValueError(
-                f"fixed_pitch_deg {pitch:g}: the orbit looks at its subject {line_of_sight_deg:g}"
-                f" deg from the horizon, and a camera fixed at {pitch:g} deg would miss it by"
-                f" {abs(pitch - line_of_sight_deg):g} deg (at most {self.tolerance_deg:g});"
-                f" fly the orbit at --elevation {-pitch:g}, or on a gimbal"
-            )
+class AutopilotTookOver(LinkError):  # noqa: N818 - what the mission experiences
+    """The autopilot left the mode the runner flies in by itself (a failsafe, or a pilot)."""
 
 
 @dataclass(frozen=True)
@@ -122,10 +106,6 @@ class Pose:
     rel_alt_m: float
     heading_deg: float
     received_at: float
-
-
-def heading_error_deg(a: float, b: float) -> float:
-    return abs((a - b + 180.0) % 360.0 - 180.0)
 
 
 async def first(stream: AsyncIterator[T], pred: Callable[[T], bool], timeout: float) -> T:
@@ -156,11 +136,18 @@ class VehicleLink:
         self.action: Any = None
         self.param: Any = None
         self.gimbal: Any = None
-        self._gimbal_id: int | None = None
-        self._fixed_camera = False
+        self.offboard: Any = None
+        self.geofence: Any = None
+        self.gimbal_id: int | None = None
+        self.fixed_camera = False
         self.pose: Pose | None = None
         self.armed = False
         self.landed: Any = None
+        self.flight_mode: FlightMode | None = None
+        self.speed_m_s = math.nan
+        """The latest ground speed (3D), from the velocity telemetry."""
+        self.messages: list[str] = []
+        """The autopilot's warnings and worse (STATUSTEXT), the first MAX_MESSAGES."""
         self.home: tuple[float, float, float] | None = None
         self._inflight: set[asyncio.Future[Any]] = set()
 
@@ -182,6 +169,8 @@ class VehicleLink:
         self.telemetry, self.action = TelemetryAsync(system), ActionAsync(system)
         self.param = ParamAsync(system)
         self.gimbal = GimbalAsync(system)
+        self.offboard = OffboardAsync(system)
+        self.geofence = GeofenceAsync(system)
         log.info("connected to the autopilot on %s", self.url)
 
     async def close(self) -> None:
@@ -221,6 +210,18 @@ class VehicleLink:
         def on_landed(s: Any) -> None:
             self.landed = s
 
+        def on_velocity(v: Any) -> None:
+            self.speed_m_s = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
+
+        def on_text(t: Any) -> None:
+            if t.type >= StatusTextType.WARNING and len(self.messages) < MAX_MESSAGES:
+                self.messages.append(f"{t.type.name}: {t.text}")
+
+        def on_mode(m: Any) -> None:
+            if m != self.flight_mode:
+                log.info("flight mode %s", getattr(m, "name", m))
+            self.flight_mode = m
+
         async def follow(stream: Any, on_item: Callable[[Any], None]) -> None:
             try:
                 async for item in stream:
@@ -233,6 +234,9 @@ class VehicleLink:
             tg.create_task(follow(tel.subscribe_position(), on_position))
             tg.create_task(follow(tel.subscribe_armed(), on_armed))
             tg.create_task(follow(tel.subscribe_landed_state(), on_landed))
+            tg.create_task(follow(tel.subscribe_flight_mode(), on_mode))
+            tg.create_task(follow(tel.subscribe_velocity_ned(), on_velocity))
+            tg.create_task(follow(tel.subscribe_status_text(), on_text))
 
     def fresh_pose(self) -> Pose:
         """The latest pose; raises :class:`LinkLost` if it is older than ``link_timeout_s``."""
@@ -242,7 +246,7 @@ class VehicleLink:
             raise LinkLost(f"no telemetry for {age:.1f} s (limit {self.config.link_timeout_s} s)")
         return pose
 
-    async def _until(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
+    async def wait_until(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
         """Poll the cache until ``pred()``; :class:`LinkLost` or :class:`LinkError` on timeout."""
         try:
             async with asyncio.timeout(timeout):
@@ -274,32 +278,7 @@ class VehicleLink:
         log.info("vehicle healthy; home %.7f %.7f %.1f m AMSL", *self.home)
         return self.home
 
-    async def ensure_link_loss_return(self) -> str:
-        """Before arming: make sure the autopilot comes home by itself if this runner dies or
-        its link drops. PX4 ships with its data-link-loss failsafe off (``NAV_DLL_ACT`` 0, as in
-        its SITL); the runner then sets it to Return (2) and says so. Another action the
-        owner chose is left alone, and an autopilot without the parameter (the kinematic
-        vehicle, whose failsafe is built in) keeps its own. Returns what applies."""
-        try:
-            action = await self._blocking(self.param.get_param_int(LINK_LOSS_PARAM))
-        except (ParamError, TimeoutError) as exc:
-            return f"the autopilot's own (no {LINK_LOSS_PARAM}: {exc})"
-        if action != 0:
-            return f"{LINK_LOSS_PARAM} {action}, as set on the autopilot"
-        try:
-            await self._blocking(self.param.set_param_int(LINK_LOSS_PARAM, LINK_LOSS_RETURN))
-        except (ParamError, TimeoutError) as exc:
-            log.warning("could not turn on the link-loss failsafe: %s", exc)
-            return f"none: {LINK_LOSS_PARAM} 0 and not settable ({exc})"
-        log.warning(
-            "the autopilot's data-link-loss failsafe was off (%s 0): set to Return (%d), so "
-            "that the vehicle comes home if the runner dies",
-            LINK_LOSS_PARAM,
-            LINK_LOSS_RETURN,
-        )
-        return f"Return ({LINK_LOSS_PARAM} set from 0 to {LINK_LOSS_RETURN} by the runner)"
-
-    async def _blocking(self, call: Any) -> Any:
+    async def blocking(self, call: Any) -> Any:
         """Await a MAVSDK call that blocks a worker thread, within ``command_timeout_s``; the
         task is kept so that close() waits for it rather than destroying the library under it."""
         task = asyncio.ensure_future(call)
@@ -323,7 +302,7 @@ class VehicleLink:
 
     async def _command_once(self, name: str, *args: Any) -> None:
         try:
-            await self._blocking(getattr(self.action, name)(*args))
+            await self.blocking(getattr(self.action, name)(*args))
         except ActionError as exc:
             raise LinkError(f"{name} refused: {exc}") from exc
         except TimeoutError:
@@ -335,10 +314,10 @@ class VehicleLink:
         cfg = self.config
         await self._command("set_takeoff_altitude", cfg.takeoff_altitude_m)
         await self._command("arm")
-        await self._until(lambda: self.armed, cfg.command_timeout_s, "armed")
+        await self.wait_until(lambda: self.armed, cfg.command_timeout_s, "armed")
         await self._command("takeoff")
         target = cfg.takeoff_altitude_m - 0.5
-        await self._until(
+        await self.wait_until(
             lambda: self.fresh_pose().rel_alt_m >= target,
             cfg.takeoff_timeout_s,
             f"takeoff to {cfg.takeoff_altitude_m:g} m",
@@ -364,65 +343,60 @@ class VehicleLink:
             dist, dyaw = self.error_to(wp)
             return dist <= cfg.arrival_tolerance_m and dyaw <= cfg.heading_tolerance_deg
 
-        await self._until(arrived, cfg.goto_timeout_s, f"arrival at view {wp.view}")
+        await self.wait_until(arrived, cfg.goto_timeout_s, f"arrival at view {wp.view}")
         return self.fresh_pose()
 
-    async def prepare_camera(self, mount: MountConfig) -> str:
-        """Before arming: decide how the camera will be pointed, and say how (for the summary
-        and the recording). A fixed camera is pointed with yaw alone; otherwise the gimbal
-        manager must announce itself within ``gimbal_probe_s`` and grant the runner control
-        (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: PX4 denies angles from a sender without it).
-        Raises :class:`MountError` when neither works."""
-        cfg = self.config
-        if mount.fixed_pitch_deg is not None:
-            self._fixed_camera = True
-            return f"fixed camera at {mount.fixed_pitch_deg:g} deg, pointed with yaw alone"
+    async def local_origin(self) -> tuple[float, float, float]:
+        """The autopilot's local NED origin (lat, lon, alt AMSL): where offboard positions are
+        measured from."""
         try:
-            found = await first(
-                self.gimbal.subscribe_gimbal_list(),
-                lambda g: len(g.gimbals) > 0,
-                cfg.gimbal_probe_s,
-            )
-        except TimeoutError:
-            raise MountError(
-                f"no gimbal manager answered within {cfg.gimbal_probe_s:g} s: for a camera "
-                "fixed to the airframe (or on a gimbal the runner may not drive) give "
-                "--camera-pitch DEG"
-            ) from None
-        gimbal_id = found.gimbals[0].gimbal_id
+            origin = await self.blocking(self.telemetry.get_gps_global_origin())
+        except (TelemetryError, TimeoutError) as exc:
+            raise LinkError(f"no GPS global origin: {exc!r}") from None
+        return origin.latitude_deg, origin.longitude_deg, float(origin.altitude_m)
+
+    async def start_offboard(self) -> None:
+        """Switch to offboard (setpoints must already stream)."""
         try:
-            async with asyncio.timeout(cfg.command_timeout_s):
-                await self.gimbal.take_control(gimbal_id, ControlMode.PRIMARY)
-        except (TimeoutError, GimbalError) as exc:
-            raise MountError(f"the gimbal manager did not give control: {exc!r}") from None
-        self._gimbal_id = gimbal_id
-        return f"gimbal {gimbal_id}, driven by the runner"
+            await self.blocking(self.offboard.start())
+        except (OffboardError, TimeoutError) as exc:
+            raise LinkError(f"offboard refused: {exc!r}") from None
+
+    async def hold(self) -> None:
+        """Hold position (leaves offboard)."""
+        await self._command("hold", retries=1)
 
     async def set_gimbal_pitch(self, pitch_deg: float) -> None:
         """Point the gimbal (after :meth:`prepare_camera`); nothing to do for a fixed camera."""
         cfg = self.config
-        if self._fixed_camera:
+        if self.fixed_camera:
             return
-        if self._gimbal_id is None:
-            raise MountError("set_gimbal_pitch before prepare_camera")
+        if self.gimbal_id is None:
+            raise RuntimeError("set_gimbal_pitch before prepare_camera")
         async with asyncio.timeout(cfg.command_timeout_s):
             await self.gimbal.set_angles(
-                self._gimbal_id, 0.0, pitch_deg, 0.0, GimbalMode.YAW_FOLLOW, SendMode.ONCE
+                self.gimbal_id, 0.0, pitch_deg, 0.0, GimbalMode.YAW_FOLLOW, SendMode.ONCE
             )
 
     async def return_and_land(self) -> None:
         """Return to launch and wait until landed and disarmed."""
-        cfg = self.config
         await self._command("return_to_launch", retries=1)
-        await self._until(
+        await self.wait_landed()
+
+    async def wait_landed(self) -> None:
+        """Wait until landed and disarmed (RTL or landing under way)."""
+        await self.wait_until(
             lambda: not self.armed and self.landed == LandedState.ON_GROUND,
-            cfg.land_timeout_s,
+            self.config.land_timeout_s,
             "landed and disarmed",
         )
         log.info("landed and disarmed")
 
-    async def make_safe(self) -> str:
-        """Best effort from a ``finally``: hold, then return and land; returns what happened."""
+    async def make_safe(self, defer: bool = False) -> str:
+        """Best effort from a ``finally``: hold, then return and land; returns what happened.
+        ``defer``: the autopilot took over (:class:`AutopilotTookOver`); give its failsafe
+        ``failsafe_grace_s`` to start a return or landing (PX4 holds a few seconds first) and
+        leave that alone, and only if none starts bring the vehicle home as usual."""
         if self.action is None:
             return "not connected"
         if not self.armed and self.landed in (None, LandedState.ON_GROUND):
@@ -432,7 +406,17 @@ class VehicleLink:
         except LinkLost as exc:  # commands cannot arrive: the vehicle's own failsafe acts
             log.error("link lost (%s): the vehicle's failsafe holds, returns and lands", exc)
             return f"failsafe (link lost: {exc})"
+        if defer:
+            with contextlib.suppress(LinkError):
+                await self.wait_until(
+                    lambda: self.flight_mode in AUTOPILOT_RETURNS,
+                    self.config.failsafe_grace_s,
+                    "the autopilot's return or landing",
+                )
         try:
+            if self.flight_mode in AUTOPILOT_RETURNS:  # its own failsafe: let it finish
+                await self.wait_landed()
+                return f"landed by the autopilot ({self.flight_mode.name})"
             with contextlib.suppress(LinkError):
                 await self._command("hold")
             await self.return_and_land()

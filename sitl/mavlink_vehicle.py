@@ -96,6 +96,12 @@ class MavlinkVehicle:
         self._lock, self._stop = threading.RLock(), threading.Event()
         self._thread: threading.Thread | None = None
         self._last_gcs_heartbeat: float | None = None
+        self._last_setpoint: float | None = None  # wall time of the last offboard setpoint
+        self._fence_upload: list[Any] = []  # MISSION_ITEM_INTs of a fence being uploaded
+        self._fence_count = 0
+        self.fence: list[Any] = []
+        """The geofence items last uploaded (MISSION_ITEM_INT, mission type FENCE); kept, not
+        enforced: the vehicle's failsafe is link loss alone."""
         self._gimbal_owner = (0, 0)
         self._streams: dict[int, list[Any]] = {}  # msg id -> [interval s, next due, builder]
         for msg_id, hz, build in (
@@ -104,6 +110,7 @@ class MavlinkVehicle:
             (M.MAVLINK_MSG_ID_HOME_POSITION, 1, self._home),
             (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20, self._global_position),
             (M.MAVLINK_MSG_ID_ATTITUDE, 20, self._attitude),
+            (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20, self._local_position),
             (M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5, self._extended_sys_state),
             (M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS, 10, self._gimbal_attitude),
             (M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS, 1, self._gimbal_status),
@@ -185,6 +192,9 @@ class MavlinkVehicle:
                 with self._lock:
                     hb = self._last_gcs_heartbeat
                     self.vehicle.set_gcs_link(hb is None or now - hb < self.config.gcs_timeout_s)
+                    if self.vehicle.mode == FlightMode.OFFBOARD and not self._setpoints_fresh(now):
+                        log.warning("offboard setpoints stopped: Hold")
+                        self.vehicle.hold()
                     self.vehicle.step((now - last) * self.config.clock_rate)  # sim runs fast
                     last = now
                     self._send_streams(now)
@@ -207,6 +217,10 @@ class MavlinkVehicle:
                     log.exception("handling %s", msg)
             if self._rx.buf_len():  # a datagram holds whole messages: drop a torn one
                 self._rx = self._parser()
+
+    def _setpoints_fresh(self, now: float) -> bool:
+        t = self._last_setpoint
+        return t is not None and now - t < self.config.offboard_timeout_s
 
     @staticmethod
     def _parser() -> Any:
@@ -244,12 +258,56 @@ class MavlinkVehicle:
         elif kind == "PARAM_REQUEST_LIST":
             for name in PARAM_NAMES:
                 self._param_value(name)
+        elif kind in ("MISSION_COUNT", "MISSION_ITEM_INT"):
+            self._fence_transfer(msg)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._setpoint(msg)
         elif kind == "GIMBAL_MANAGER_SET_ATTITUDE" and all(map(math.isfinite, msg.q)):
             w, x, y, z = msg.q
             pitch = math.degrees(math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x)))))
             yaw = math.degrees(math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
             if not msg.flags & M.GIMBAL_MANAGER_FLAGS_YAW_LOCK:
                 self.vehicle.set_gimbal(pitch, yaw)
+
+    def _fence_transfer(self, msg: Any) -> None:
+        """The mission protocol's upload, for geofences only: COUNT, then a REQUEST_INT for
+        each item, then an ACK; missions and rally points are refused (UNSUPPORTED)."""
+        to = (msg.get_srcSystem(), msg.get_srcComponent())
+        fence = M.MAV_MISSION_TYPE_FENCE
+        if msg.mission_type != fence:
+            self._mav.mission_ack_send(*to, M.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        if msg.get_type() == "MISSION_COUNT":
+            self._fence_upload, self._fence_count = [], int(msg.count)
+        elif msg.seq == len(self._fence_upload) < self._fence_count:
+            self._fence_upload.append(msg)
+        else:
+            self._mav.mission_ack_send(*to, M.MAV_MISSION_INVALID_SEQUENCE, fence)
+            return
+        if len(self._fence_upload) < self._fence_count:
+            self._mav.mission_request_int_send(*to, len(self._fence_upload), fence)
+        else:
+            self.fence = self._fence_upload
+            self._mav.mission_ack_send(*to, M.MAV_MISSION_ACCEPTED, fence)
+            log.info("geofence of %d items uploaded", len(self.fence))
+
+    def _setpoint(self, msg: Any) -> None:
+        """An offboard setpoint in the local NED frame, whose origin is home: position (needed),
+        velocity feed-forward and yaw where the type mask does not ignore them."""
+        mask = msg.type_mask
+        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED or mask & 0b111:
+            log.info("offboard setpoint ignored: frame %d, type mask %#x", msg.coordinate_frame,
+                     mask)  # fmt: skip
+            return
+        values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.yaw)
+        if not all(map(math.isfinite, values[:3])):
+            return
+        velocity = [0.0, 0.0, 0.0] if mask & 0b111000 else [msg.vy, msg.vx, -msg.vz]
+        yaw = math.nan if mask & 0x400 else math.degrees(msg.yaw)
+        if not all(map(math.isfinite, velocity)):
+            return
+        self.vehicle.set_offboard_setpoint([msg.y, msg.x, -msg.z], velocity, yaw)
+        self._last_setpoint = time.monotonic()
 
     def _param_value(self, name: str) -> None:
         """Echo a parameter; an unknown one gets no answer, as PX4 does."""
@@ -302,9 +360,12 @@ class MavlinkVehicle:
         elif cmd == M.MAV_CMD_DO_SET_MODE:
             mode = MODES.get((int(p[1]), int(p[2])))
             actions = {FlightMode.HOLD: v.hold, FlightMode.TAKEOFF: v.takeoff,
-                       FlightMode.LAND: v.land, FlightMode.RTL: v.rtl}  # fmt: skip
+                       FlightMode.LAND: v.land, FlightMode.RTL: v.rtl,
+                       FlightMode.OFFBOARD: v.offboard}  # fmt: skip
             if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or mode not in actions:
                 return DENIED
+            if mode == FlightMode.OFFBOARD and not self._setpoints_fresh(time.monotonic()):
+                return DENIED  # PX4 too: setpoints must stream before the switch
             ok = actions[mode]()
         elif cmd in (M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_DO_ORBIT):
             if frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
@@ -331,7 +392,7 @@ class MavlinkVehicle:
             ok = not int(p[4]) & M.GIMBAL_MANAGER_FLAGS_YAW_LOCK and v.set_gimbal(p[0], p[1])
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
             gimbal_info = (280, 283) if self.has_gimbal else ()  # GIMBAL_MANAGER/DEVICE_INFO
-            known = (*gimbal_info, *self._streams)
+            known = (*gimbal_info, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, *self._streams)
             return ACCEPTED if int(p[0]) in known else UNSUPPORTED
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             stream = self._streams.get(int(p[0]))
@@ -354,6 +415,10 @@ class MavlinkVehicle:
                 self._ms(), b"curiosity", b"kinematic", b"", 0, 0, 0, GIMBAL_CAPS, 0, 0.0, 0.0,
                 lo, hi, -math.pi, math.pi, GIMBAL_DEVICE_ID,
             )  # fmt: skip
+        elif msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:  # the local frame's origin: home
+            c = self.config
+            lat, lon = round(c.home_lat_deg * 1e7), round(c.home_lon_deg * 1e7)
+            self._mav.gps_global_origin_send(lat, lon, round(c.home_alt_amsl_m * 1000.0), 0)
         else:
             self._mav.send(self._streams[msg_id][2]())
 
@@ -389,6 +454,11 @@ class MavlinkVehicle:
             round(p.alt_amsl_m * 1000.0), round(p.rel_alt_m * 1000.0), vn, ve, -vu,
             round(p.yaw_deg * 100.0) % 36000,
         )  # fmt: skip
+
+    def _local_position(self) -> Any:
+        p = self.vehicle.pose()
+        (e, n, u), (ve, vn, vu) = p.enu_m, p.vel_enu_m_s
+        return self._mav.local_position_ned_encode(self._ms(), n, e, -u, vn, ve, -vu)
 
     def _attitude(self) -> Any:
         yaw = math.radians((self.vehicle.yaw_deg + 180.0) % 360.0 - 180.0)

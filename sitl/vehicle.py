@@ -54,6 +54,12 @@ class VehicleConfig:
     """Distance at which takeoff and RTL phases count as reached."""
     disarm_after_land_s: float = 2.0
     """Auto-disarm this long after touchdown (PX4's COM_DISARM_LAND), in sim seconds."""
+    offboard_timeout_s: float = 1.0
+    """No offboard setpoint for this long (wall seconds, as PX4's COM_OF_LOSS_T) -> Hold; and
+    Offboard mode is refused unless a setpoint came within it."""
+    offboard_gain_per_s: float = 1.0
+    """Offboard position error gain (1/s): velocity = feed-forward + gain * error (PX4's
+    MPC_XY_P is 0.95)."""
     gcs_timeout_s: float = 3.0
     """No ground-station HEARTBEAT for this long -> Hold. Wall seconds: the GCS runs on the
     wall clock, so its 1 Hz heartbeat does not speed up with ``clock_rate``."""
@@ -69,7 +75,7 @@ class VehicleConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name.startswith(("max_", "clock_", "physics_")) and not value > 0.0:
+            if f.name.startswith(("max_", "clock_", "physics_", "offboard_")) and not value > 0.0:
                 raise ValueError(f"VehicleConfig.{f.name} must be > 0, got {value}")
 
     def enu(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> np.ndarray:
@@ -93,6 +99,7 @@ class FlightMode(enum.Enum):
     LAND = (4, 6)
     RTL = (4, 5)
     ORBIT = (3, 1)  # POSCTL.ORBIT
+    OFFBOARD = (6, 0)
 
     @property
     def custom_mode(self) -> int:
@@ -197,6 +204,8 @@ class KinematicVehicle:
         self._target, self._target_yaw, self._gimbal_target = np.zeros(3), 0.0, np.array(fixed)
         self._rtl_phase = ""  # "climb", "return", "land"
         self._orbit: tuple[float, float, float, float, float] | None = None
+        self._setpoint: tuple[np.ndarray, np.ndarray] | None = None  # offboard ENU pos, vel
+        self._setpoint_yaw = math.nan
         self._landed_at: float | None = None
         self._link_lost_at: float | None = None
 
@@ -296,6 +305,24 @@ class KinematicVehicle:
         self._target[2] = max(c[2], 0.0)
         return True
 
+    def set_offboard_setpoint(self, position_enu: np.ndarray, velocity_enu: np.ndarray,
+                              yaw_deg: float = math.nan) -> None:  # fmt: skip
+        """The offboard setpoint (SET_POSITION_TARGET_LOCAL_NED): a position from home with a
+        velocity feed-forward and a heading (NaN: keep); flown only in Offboard mode."""
+        self._setpoint = (np.array(position_enu, dtype=float), np.array(velocity_enu, dtype=float))
+        self._setpoint_yaw = yaw_deg
+        if self.mode == FlightMode.OFFBOARD and not math.isnan(yaw_deg):
+            self._target_yaw = yaw_deg % 360.0
+
+    def offboard(self) -> bool:
+        """Enter Offboard mode (the MAVLink side checks that setpoints are streaming)."""
+        if not self._flying("offboard") or self._setpoint is None:
+            return False
+        self._set_mode(FlightMode.OFFBOARD)
+        yaw = self._setpoint_yaw
+        self._target_yaw = self.yaw_deg if math.isnan(yaw) else yaw % 360.0
+        return True
+
     def set_gimbal(self, pitch_deg: float = math.nan, yaw_deg: float = math.nan) -> bool:
         """Point the camera; NaN keeps an axis, pitch is clamped to the mechanical range. A
         fixed camera does not move (False)."""
@@ -344,15 +371,45 @@ class KinematicVehicle:
             reach = r / math.cos(lead)  # so that on the circle the chase is purely tangential
             self._target[:2] = (e + reach * math.cos(phi), n + reach * math.sin(phi))
             self._target_yaw = self._yaw_to(e, n)
-        self.pos[:2], self.vel[:2] = _track(self.pos[:2], self.vel[:2], self._target[:2], speed,
-                                            cfg.max_accel_m_s2, dt)  # fmt: skip
-        vz = cfg.max_climb_m_s if self._target[2] >= self.pos[2] else cfg.max_descent_m_s
-        p, self.vel[2:] = _track(self.pos[2:], self.vel[2:], self._target[2:], vz,
-                                 cfg.max_accel_m_s2, dt)  # fmt: skip
-        self.pos[2:] = np.maximum(p, 0.0)
+        if self.mode == FlightMode.OFFBOARD and self._setpoint is not None:
+            self._follow_setpoint(*self._setpoint, dt)
+        else:
+            self.pos[:2], self.vel[:2] = _track(self.pos[:2], self.vel[:2], self._target[:2],
+                                                speed, cfg.max_accel_m_s2, dt)  # fmt: skip
+            vz = cfg.max_climb_m_s if self._target[2] >= self.pos[2] else cfg.max_descent_m_s
+            p, self.vel[2:] = _track(self.pos[2:], self.vel[2:], self._target[2:], vz,
+                                     cfg.max_accel_m_s2, dt)  # fmt: skip
+            self.pos[2:] = np.maximum(p, 0.0)
         turn = cfg.max_yaw_rate_deg_s * dt
         self.yaw_deg = _toward_angle(self.yaw_deg, self._target_yaw, turn) % 360.0
         self._advance_modes()
+
+    def _follow_setpoint(self, target: np.ndarray, feed_forward: np.ndarray, dt: float) -> None:
+        """Offboard: velocity = feed-forward + gain * position error, within the speed, climb
+        and acceleration bounds (a position controller's outer loop, as PX4's); the
+        correction's speed follows the braking curve of half the acceleration bound, as
+        :func:`_track` does, so a vehicle that lags its setpoint does not overshoot it."""
+        cfg = self.config
+        wanted = np.array(feed_forward, dtype=float)
+        for axis in (slice(0, 2), slice(2, 3)):  # the correction brakes in time: no overshoot
+            error = target[axis] - self.pos[axis]
+            dist = float(np.linalg.norm(error))
+            if dist > 1e-9:
+                speed = min(cfg.offboard_gain_per_s * dist, math.sqrt(cfg.max_accel_m_s2 * dist))
+                wanted[axis] += error / dist * speed
+        horizontal = float(np.linalg.norm(wanted[:2]))
+        if horizontal > cfg.max_speed_m_s:
+            wanted[:2] *= cfg.max_speed_m_s / horizontal
+        wanted[2] = min(cfg.max_climb_m_s, max(-cfg.max_descent_m_s, wanted[2]))
+        dv = wanted - self.vel
+        for axis in (slice(0, 2), slice(2, 3)):
+            n = float(np.linalg.norm(dv[axis]))
+            if n > cfg.max_accel_m_s2 * dt:
+                dv[axis] *= cfg.max_accel_m_s2 * dt / n
+        self.vel += dv
+        self.pos += self.vel * dt
+        self.pos[2] = max(self.pos[2], 0.0)
+        self._target = self.pos.copy()  # leaving Offboard (Hold) brakes from here
 
     def _advance_modes(self) -> None:
         """Mode transitions on arrival: takeoff -> Hold, RTL legs, touchdown."""

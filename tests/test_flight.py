@@ -16,14 +16,12 @@ import socket
 import subprocess
 import threading
 import time
-from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
-import rerun as rr
 
 from agent.idle import IdleConfig
 from agent.policies import tracked
@@ -35,7 +33,7 @@ from flight.mission import ABANDONED, Mission
 from flight.vehicle_link import LinkConfig, LinkError, LinkLost, VehicleLink
 from orbit.geometry import OrbitConfig
 from tests.support.aio import run
-from tests.support.data import read_jsonl
+from tests.support.data import read_jsonl, steps_per_entity
 from tests.support.processes import REPO, child_env, curiosity_command
 
 ORBIT = OrbitConfig()
@@ -43,15 +41,6 @@ ORBIT = OrbitConfig()
 
 def _args(out: Path, *extra: str) -> Any:
     return build_parser().parse_args(["fly", "--sitl", "--out", str(out), *extra])
-
-
-def _steps_per_entity(path: Path) -> dict[str, list[int]]:
-    steps: dict[str, list[int]] = defaultdict(list)
-    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
-        batch = chunk.to_record_batch()
-        if "step" in batch.schema.names:
-            steps[chunk.entity_path] += batch.column("step").to_pylist()
-    return {k: sorted(v) for k, v in steps.items()}
 
 
 def _answers(out: Path) -> list[dict[str, Any]]:
@@ -79,7 +68,12 @@ def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
     summary = fly_sitl(args, "embedded")
     assert summary == json.loads((out / "summary.json").read_text())
     assert summary["camera_mount"] == "gimbal 1, driven by the runner"
+    assert summary["orbit_moves"] == "arc"  # offboard setpoints along the ring
+    assert summary["autopilot_fence"] == "inclusion circle of 300 m around home, uploaded"
     assert summary["steps"] == 12 and len(summary["actions"]) == 12
+    # Every frame within the arrival gate of its view (1 m), facing the subject.
+    assert len(summary["framed"]) == 13
+    assert all(f["distance_m"] <= 1.0 and f["heading_error_deg"] <= 3.0 for f in summary["framed"])
     assert summary["faults"] == []
     assert summary["requests"] == summary["interactions"] == summary["actions"].count("request")
     assert summary["interactions"] >= 1
@@ -96,7 +90,7 @@ def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
     assert summary["training_rounds"] >= 1 and len(summary["ap"]) >= 2
     for phase in ("decision", "tracker", "frame_grab", "logging", "moving", "training"):
         assert summary["timings"][phase]["count"] >= 1, phase
-    steps = _steps_per_entity(out / "flight.rrd")
+    steps = steps_per_entity(out / "flight.rrd")
     for entity in (
         "/camera/image",
         "/camera/image/truth",
@@ -191,7 +185,7 @@ def test_sitl_killed_mid_mission_ends_safely(tmp_path: Path, start_sitl: Any) ->
     summary = json.loads((out / "summary.json").read_text())
     assert 3 <= summary["steps"] < 30
     assert summary["faults"] and summary["safe_state"].startswith("failsafe")
-    steps = _steps_per_entity(out / "flight.rrd")
+    steps = steps_per_entity(out / "flight.rrd")
     assert steps["/camera/image"] == list(range(summary["steps"]))
     assert not math.isnan(summary["visited"][-1]["radius_m"])
 
@@ -209,7 +203,7 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
     out = tmp_path / "frozen"
     link_timeout_s = 1.5
     waiting = asyncio.Event()
-    until = VehicleLink._until
+    until = VehicleLink.wait_until
 
     async def spy(self: VehicleLink, pred: Any, timeout: float, what: str) -> None:
         if what.startswith("arrival") and mission.completed_steps >= 3:
@@ -226,7 +220,7 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
             detected_at.append(time.monotonic())
             raise
 
-    monkeypatch.setattr(VehicleLink, "_until", spy)
+    monkeypatch.setattr(VehicleLink, "wait_until", spy)
     monkeypatch.setattr(VehicleLink, "fresh_pose", fresh_spy)
     broker = demo_broker
     sitl = start_sitl(
@@ -284,7 +278,7 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
         assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
     else:
         assert summary["safe_state"].startswith("failsafe (link lost"), summary["safe_state"]
-    steps = _steps_per_entity(out / "flight.rrd")
+    steps = steps_per_entity(out / "flight.rrd")
     assert steps["/camera/image"] == list(range(summary["steps"]))
     answers = _answers(out)
     assert summary["accepted_replies"] >= 1 and len(answers) == summary["accepted_replies"]
@@ -360,7 +354,7 @@ def test_every_interrupt_ends_the_flight_safely_and_truthfully(
     else:
         assert summary["final"]["armed"] is True  # in the air, on its own failsafe
     assert not any("Traceback" in line for line in runner.lines)
-    steps = _steps_per_entity(out / "flight.rrd")  # the recording is closed and readable
+    steps = steps_per_entity(out / "flight.rrd")  # the recording is closed and readable
     assert steps["/camera/image"] == list(range(summary["steps"]))
     assert _processes_naming(out / "space") == []  # the simulator did not outlive the runner
 
@@ -458,7 +452,7 @@ def test_an_idle_policy_ends_the_orbit_early_and_lands(tmp_path: Path, start_sit
     assert summary["safe_state"] == "returned and landed"
     assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
     _check_orbit(summary)
-    assert _steps_per_entity(out / "flight.rrd")["/camera/image"] == list(range(moves))
+    assert steps_per_entity(out / "flight.rrd")["/camera/image"] == list(range(moves))
 
 
 def test_a_stop_when_idle_count_of_one_is_refused(
@@ -575,7 +569,7 @@ def test_a_camera_that_stalls_mid_orbit_ends_it_with_status_5_and_lands(
     assert summary["safe_state"] == "returned and landed"
     assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
     assert "Traceback" not in caplog.text
-    steps = _steps_per_entity(out / "flight.rrd")  # closed and readable
+    steps = steps_per_entity(out / "flight.rrd")  # closed and readable
     assert steps["/camera/image"] == list(range(summary["steps"]))
 
 
@@ -603,3 +597,43 @@ def test_a_vehicle_without_a_gimbal_flies_with_a_fixed_camera_or_is_refused(
     assert summary["camera_mount"].startswith("fixed camera at -30 deg")
     assert summary["steps"] == 2 and summary["safe_state"] == "returned and landed"
     _check_orbit(summary)  # yaw alone still faces the subject at every orbit point
+
+
+@pytest.mark.slow
+def test_an_interrupted_flight_resumes_where_it_stopped(tmp_path: Path) -> None:
+    """Ctrl-C after a few steps, then ``fly --resume DIR``: the same options (from
+    mission.json), the trainee and the clock from resume.pt, the answers kept and appended to,
+    the rest of the steps flown, both recordings readable."""
+    out = tmp_path / "resumed"
+    runner = Runner(out)  # 30 orbit steps at 8x
+    try:
+        runner.wait_for("orbit begins")
+        deadline = time.monotonic() + 60.0
+        while not (out / "resume.pt").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        runner.proc.send_signal(signal.SIGINT)
+        assert runner.proc.wait(timeout=60.0) == 130
+    finally:
+        if runner.proc.poll() is None:
+            runner.proc.kill()
+    first = json.loads((out / "summary.json").read_text())
+    answers = _answers(out)
+    assert 1 <= first["steps"] < 30 and answers
+    assert main(["fly", "--resume", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["resumed_at"] == first["steps"] and summary["steps"] == 30
+    assert summary["actions"][: first["steps"]] == first["actions"][: first["steps"]]
+    assert summary["requests"] == summary["actions"].count("request")
+    assert summary["safe_state"] == "returned and landed"
+    resumed_answers = _answers(out)
+    assert resumed_answers[: len(answers)] == answers  # nothing accepted was lost
+    assert len(resumed_answers) == summary["accepted_replies"] > len(answers)
+    assert steps_per_entity(out / "flight.rrd")["/camera/image"] == list(range(first["steps"]))
+    resumed = steps_per_entity(out / "flight-resumed-1.rrd")["/camera/image"]
+    assert resumed == list(range(first["steps"], 30))
+    # The trainee went on learning: AP after the resume does not restart from the base model.
+    assert summary["ap"][: len(first["ap"])] == first["ap"]
+    with pytest.raises(SystemExit) as done:  # all 30 flown: nothing left to resume
+        main(["fly", "--resume", str(out)])
+    assert done.value.code == 2

@@ -79,3 +79,33 @@ def test_a_bad_connection_url_and_a_file_as_out_are_refused(
             main(["fly", *flags])
         assert exit_info.value.code == 2
         assert named in capsys.readouterr().err
+
+
+def test_resume_refuses_a_directory_without_a_flight_in_one_line(
+    bad_files: dict[str, Path], capsys: pytest.CaptureFixture
+) -> None:
+    root = bad_files["root"]
+    empty = root / "empty"
+    empty.mkdir()
+    broken = root / "broken"
+    broken.mkdir()
+    (broken / "mission.json").write_text('{"arguments": {"sitl": true, "steps": 4}}')
+    (broken / "resume.pt").write_bytes(b"not a torch file")
+    malicious = root / "malicious_resume"
+    malicious.mkdir()
+    (malicious / "mission.json").write_text('{"arguments": {"sitl": true}}')
+    (malicious / "resume.pt").write_bytes((root / "malicious.pt").read_bytes())
+    for directory, named in (
+        (root / "nonexistent", "mission.json: not found"),
+        (empty, "mission.json: not found"),
+        (broken, "resume.pt: not a flight progress file"),
+        (malicious, "resume.pt: not a flight progress file"),  # weights_only refuses it
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["fly", "--resume", str(directory)])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert named in err and "Traceback" not in err and "pwned" not in err, err
+    with pytest.raises(SystemExit):
+        main(["fly", "--sitl"])  # neither --out nor --resume
+    assert "--out DIR is required" in capsys.readouterr().err

@@ -2,12 +2,14 @@
 
 ``curiosity fly --sitl --px4`` replaces the project's kinematic vehicle by PX4: the simulated
 camera renders from the pose PX4 reports, the simulated operator answers from the truth of
-those frames, and the runner flies PX4 through MAVSDK like any vehicle. Once with PX4's gimbal
-module (the runner must take control of the gimbal manager before PX4 accepts angles), then on
-the stock airframe, which has no gimbal at all: refusals before arming (geofence, no way to
-point the camera), a fixed-camera flight, and flights ended mid-orbit by Ctrl-C and by SIGKILL.
-PX4 runs at 1x real time, so these are the slowest tests of the suite (about 2 minutes a
-flight, 9 minutes in all).
+those frames, and the runner flies PX4 through MAVSDK like any vehicle, its orbit moves as
+offboard arcs. Twelve agent steps with PX4's gimbal module (the runner must take control of
+the gimbal manager before PX4 accepts angles), twelve orbit steps on the stock airframe, which
+has no gimbal, after its refusals before arming (geofence, no way to point the camera); then
+flights cut short on PX4 (Ctrl-C, SIGKILL, the camera stream dying, PX4's battery failsafe),
+each ending with PX4 landed and disarmed by its own telemetry and completed by ``fly
+--resume``. PX4 runs at 1x real time: these are the slowest tests of the suite (about 25
+minutes in all).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import json
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import threading
 import time
@@ -28,6 +31,7 @@ import pytest
 from curiosity_cli import main
 from flight.runtime import die_with_parent
 from orbit.geometry import OrbitConfig
+from tests.support.data import read_jsonl, steps_per_entity
 from tests.support.processes import REPO, SHARED, child_env, curiosity_command
 
 TARBALL = SHARED / "px4" / "px4-sitl-sih-v1.16.2.tar.zst"
@@ -87,28 +91,74 @@ def _fly(out: Path, *flags: str) -> tuple[int, dict[str, Any]]:
     return status, json.loads((out / "summary.json").read_text())
 
 
-def _check_orbit_on_px4(summary: dict[str, Any]) -> None:
-    """Every arrival on the ring and facing the subject (PX4's own position control)."""
-    for v in summary["visited"]:
-        assert abs(v["radius_m"] - ORBIT.radius_m) <= 1.5, v
-        assert abs(v["height_m"] - ORBIT.height_m) <= 1.5, v
-        assert v["heading_error_deg"] <= 3.0, v
+def _resume(out: Path) -> tuple[int, dict[str, Any]]:
+    status = main(["fly", "--resume", str(out)])
+    return status, json.loads((out / "summary.json").read_text())
+
+
+def _check_frames_on_px4(summary: dict[str, Any]) -> None:
+    """Every frame taken on the ring and facing the subject (PX4's own position control):
+    radius, height and heading within 1.5 m, 1.5 m and 5 degrees."""
+    assert summary["framed"], summary["faults"]
+    for f in summary["framed"]:
+        assert abs(f["radius_m"] - ORBIT.radius_m) <= 1.5, f
+        assert abs(f["height_m"] - ORBIT.height_m) <= 1.5, f
+        assert f["heading_error_deg"] <= 5.0, f
+
+
+def _print_moves(what: str, summary: dict[str, Any]) -> None:
+    moving = summary["timings"].get("moving")
+    if moving:
+        print(f"{what}: {moving['count']} moves ({summary['orbit_moves']}), mean "
+              f"{moving['mean_s']:.2f} s, max {moving['max_s']:.2f} s")  # fmt: skip
+
+
+def _set_params(**values: float | int) -> None:
+    """Set PX4 parameters over its ground-station stream (before a flight: the simulator's
+    pose source listens on that port while one runs)."""
+    from pymavlink import mavutil
+
+    m = mavutil.mavlink
+    conn = mavutil.mavlink_connection(GCS_STREAM)
+    try:
+        assert conn.wait_heartbeat(timeout=30) is not None
+        for name, value in values.items():
+            if isinstance(value, int):  # PX4 sends and takes INT32 parameters bytewise
+                raw, kind = struct.unpack("<f", struct.pack("<i", value))[0], m.MAV_PARAM_TYPE_INT32
+            else:
+                raw, kind = float(value), m.MAV_PARAM_TYPE_REAL32
+            for _ in range(5):
+                conn.mav.param_set_send(conn.target_system, 1, name.encode(), raw, kind)
+                echo = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+                while echo is not None and echo.param_id != name:
+                    echo = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+                if echo is not None and echo.param_value == raw:
+                    break
+            else:
+                raise AssertionError(f"PX4 did not take {name} = {value}")
+    finally:
+        conn.close()
 
 
 @pytest.mark.parametrize("px4", [True], indirect=True)
-def test_the_whole_loop_on_px4_with_its_gimbal(tmp_path: Path, px4: Any) -> None:
+def test_twelve_agent_steps_on_px4_with_its_gimbal(tmp_path: Path, px4: Any) -> None:
     out = tmp_path / "gimbal"
-    status, summary = _fly(out, "--steps", "3", "--policy", "jump7")
+    status, summary = _fly(out, "--steps", "12", "--stop-when-idle", "0")  # the shipped agent
     assert status == 0, summary["faults"]
+    assert summary["policy"] == "agent" and summary["steps"] == 12
     assert summary["camera_mount"].startswith("gimbal")  # found, and control taken
+    assert summary["orbit_moves"] == "arc"
+    assert summary["autopilot_fence"].endswith("uploaded")
     assert summary["safe_state"] == "returned and landed"
     assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
-    _check_orbit_on_px4(summary)
+    _check_frames_on_px4(summary)
+    assert len(summary["framed"]) == 13  # before the first step and after each
     # The simulated operator answered from the truth of frames rendered at PX4's pose, and
     # the answer trained the detector: agent, trainee, operator and recording on PX4.
     assert summary["accepted_replies"] >= 1 and summary["training_rounds"] >= 1
     assert len(summary["ap"]) >= 2
-    assert (out / "flight.rrd").stat().st_size > 0
+    assert steps_per_entity(out / "flight.rrd")["/camera/image"] == list(range(12))
+    _print_moves("PX4 with gimbal, agent", summary)
 
 
 @pytest.mark.parametrize("px4", [False], indirect=True)
@@ -126,13 +176,17 @@ def test_px4_without_a_gimbal_needs_a_fixed_camera_pitch(
     assert refused["final"] in (None, {"armed": False, "landed": "ON_GROUND"})
     assert time.monotonic() - started < 60  # refused before arming, not after a takeoff
 
-    status, summary = _fly(
-        tmp_path / "fixed", "--steps", "2", "--policy", "orbit", "--camera-pitch", "-30"
-    )
+    flags = ("--steps", "12", "--policy", "orbit", "--camera-pitch", "-30")
+    status, summary = _fly(tmp_path / "fixed", *flags)
     assert status == 0, summary["faults"]
     assert summary["camera_mount"].startswith("fixed camera at -30 deg")
     assert summary["safe_state"] == "returned and landed"
-    _check_orbit_on_px4(summary)
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    assert summary["actions"].count("right") == 6  # the orbit baseline: ask, move, ask, ...
+    _check_frames_on_px4(summary)
+    moves = [v for v in summary["visited"] if v["step"] >= 0]
+    assert len(moves) == 6 and all(v["distance_m"] <= 1.5 for v in moves)
+    _print_moves("PX4 without gimbal, orbit", summary)
 
 
 def _px4_state(conn: Any) -> tuple[bool, int] | None:
@@ -152,55 +206,142 @@ def _px4_state(conn: Any) -> tuple[bool, int] | None:
     return None if armed is None or landed is None else (armed, landed)
 
 
-@pytest.mark.parametrize("px4", [False], indirect=True)
-@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
-def test_a_flight_ended_mid_orbit_leaves_px4_landed(tmp_path: Path, px4: Any, how: str) -> None:
-    """Ctrl-C: the runner brings PX4 home itself and exits 130. SIGKILL cannot be handled:
-    PX4's data-link-loss failsafe, which the runner turned on before arming (PX4's SITL ships
-    with it off), must bring the vehicle back. Either way PX4's own telemetry, read once the
-    runner and its simulator are gone, ends landed and disarmed."""
+class Runner:
+    """``curiosity fly --sitl --px4`` in a child process, its log drained (never blocking)."""
+
+    def __init__(self, out: Path, *flags: str) -> None:
+        cmd = curiosity_command("fly", "--sitl", "--px4", GCS_STREAM, *flags, "--out", str(out))
+        self.out = out
+        self.proc = subprocess.Popen(
+            cmd, stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env()
+        )
+        self.lines: list[str] = []
+        self.begun = threading.Event()
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line)
+            if "orbit begins" in line:
+                self.begun.set()
+
+    def wait_for_steps(self, steps: int, timeout_s: float = 240.0) -> None:
+        """Until the flight saved its progress after ``steps`` steps (a bound, not a timing)."""
+        assert self.begun.wait(timeout=timeout_s), self.lines[-5:]  # takeoff and transit
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if (self.out / "resume.pt").exists() and _steps_done(self.out) >= steps:
+                return
+            time.sleep(0.2)
+        raise AssertionError(f"fewer than {steps} steps in {timeout_s:g} s: {self.lines[-5:]}")
+
+    def simulator_pid(self) -> int:
+        """The ``curiosity sitl`` child: the camera and the operator, not the vehicle."""
+        children = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text()
+        for pid in map(int, children.split()):
+            if b"sitl" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0"):
+                return pid
+        raise AssertionError(f"no curiosity sitl among the runner's children {children}")
+
+
+def _steps_done(out: Path) -> int:
+    import torch
+
+    try:
+        return int(torch.load(out / "resume.pt", weights_only=True)["steps_done"])
+    except (OSError, RuntimeError, EOFError):  # being replaced this very moment
+        return 0
+
+
+def _wait_landed_and_disarmed(timeout_s: float = 240.0) -> None:
+    """From PX4's own telemetry: landed and disarmed within ``timeout_s`` (link-loss delay,
+    return, descent: a bound)."""
     from pymavlink import mavutil
 
-    out = tmp_path / how
-    flags = ["--px4", GCS_STREAM, "--camera-pitch", "-30", "--steps", "30", "--policy", "orbit"]
-    proc = subprocess.Popen(
-        curiosity_command("fly", "--sitl", *flags, "--out", str(out)),
-        stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env(),
-    )  # fmt: skip
-    lines: list[str] = []
-    begun = threading.Event()
-
-    def drain() -> None:  # the runner must never block on a full pipe
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            lines.append(line)
-            if "orbit begins" in line:
-                begun.set()
-
-    threading.Thread(target=drain, daemon=True).start()
-    try:
-        assert begun.wait(timeout=180), lines[-5:]  # PX4's takeoff and transit: a bound
-        time.sleep(3.0)  # mid-orbit
-        proc.send_signal(signal.Signals[how])
-        status = proc.wait(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert status == (130 if how == "SIGINT" else -signal.SIGKILL)
-    assert not any("Traceback" in line for line in lines)
     conn = mavutil.mavlink_connection(GCS_STREAM)
     try:
-        if how == "SIGKILL":  # left in the air: PX4 alone must come home
-            assert _px4_state(conn) == (True, mavutil.mavlink.MAV_LANDED_STATE_IN_AIR)
-        else:
-            summary = json.loads((out / "summary.json").read_text())
-            assert summary["safe_state"] == "returned and landed" and summary["signals"] == [how]
-        deadline = time.monotonic() + 240  # link-loss delay, return, descent: a bound
+        deadline = time.monotonic() + timeout_s
         state = None
         while time.monotonic() < deadline:
             state = _px4_state(conn)
             if state == (False, mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND):
-                break
-        assert state == (False, mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND)
+                return
+        raise AssertionError(f"PX4 not landed and disarmed: {state}")
     finally:
         conn.close()
+
+
+def _check_resumed(out: Path, answers_before: list[dict[str, Any]], steps: int) -> None:
+    """``fly --resume`` finished the orbit: every step flown once, the earlier answers kept."""
+    status, summary = _resume(out)
+    assert status == 0, summary["faults"]
+    assert summary["steps"] == steps and 1 <= summary["resumed_at"] < steps
+    assert summary["safe_state"] == "returned and landed"
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    answers = read_jsonl(out / "annotations" / "answers.jsonl")
+    assert answers[: len(answers_before)] == answers_before  # nothing accepted was lost
+    assert len(answers) == summary["accepted_replies"]
+    resumed = steps_per_entity(out / "flight-resumed-1.rrd")["/camera/image"]
+    assert resumed == list(range(summary["resumed_at"], steps))
+    _check_frames_on_px4(summary)
+
+
+@pytest.mark.parametrize("px4", [False], indirect=True)
+@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL", "camera"])
+def test_a_flight_cut_short_on_px4_lands_and_resumes(tmp_path: Path, px4: Any, how: str) -> None:
+    """Ctrl-C: the runner brings PX4 home itself and exits 130. SIGKILL cannot be handled:
+    PX4's data-link-loss failsafe, which the runner turned on before arming (PX4's SITL ships
+    with it off), must bring the vehicle back. The camera stream dying (the simulator killed,
+    PX4 flying on): the runner ends the orbit and lands, exit 5. Each time PX4's own
+    telemetry ends landed and disarmed, the recording reads back, and ``--resume`` flies the
+    rest of the orbit."""
+    out = tmp_path / how
+    steps = 6
+    runner = Runner(out, "--camera-pitch", "-30", "--steps", str(steps), "--policy", "orbit")
+    try:
+        runner.wait_for_steps(2)
+        if how == "camera":
+            os.kill(runner.simulator_pid(), signal.SIGKILL)
+        else:
+            runner.proc.send_signal(signal.Signals[how])
+        status = runner.proc.wait(timeout=240)
+    finally:
+        if runner.proc.poll() is None:
+            runner.proc.kill()
+    assert status == {"SIGINT": 130, "SIGKILL": -signal.SIGKILL, "camera": 5}[how]
+    assert not any("Traceback" in line for line in runner.lines)
+    _wait_landed_and_disarmed()
+    if how != "SIGKILL":  # the runner said how it ended
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["safe_state"] == "returned and landed", summary["faults"]
+        if how == "camera":
+            assert any("Camera" in f or "Stream" in f for f in summary["faults"])
+        recorded = steps_per_entity(out / "flight.rrd")["/camera/image"]
+        assert recorded == list(range(summary["steps"]))
+    answers = read_jsonl(out / "annotations" / "answers.jsonl")
+    assert answers, "the orbit baseline asks at its first step"
+    _check_resumed(out, answers, steps)
+
+
+@pytest.mark.parametrize("px4", [False], indirect=True)
+def test_px4_battery_failsafe_ends_the_orbit_then_resume_completes_it(
+    tmp_path: Path, px4: Any
+) -> None:
+    """SIH drains its battery to empty in 80 s of flight: PX4's critical-battery failsafe
+    (COM_LOW_BAT_ACT 3, stock) takes the vehicle out of offboard mid-orbit. The runner must
+    notice, leave PX4's return and landing alone (exit 7), and say why; with a fresh battery
+    ``--resume`` flies the rest of the orbit."""
+    _set_params(SIM_BAT_MIN_PCT=0.0, SIM_BAT_DRAIN=80.0)
+    out = tmp_path / "battery"
+    steps = 30
+    status, summary = _fly(out, "--camera-pitch", "-30", "--steps", str(steps), "--policy", "orbit")
+    assert status == 7, summary["faults"]
+    assert 1 <= summary["steps"] < steps
+    assert any(f.startswith("AutopilotTookOver") for f in summary["faults"])
+    assert summary["safe_state"].startswith("landed by the autopilot"), summary["safe_state"]
+    assert any("battery" in m.lower() for m in summary["autopilot_messages"])
+    assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
+    answers = read_jsonl(out / "annotations" / "answers.jsonl")
+    _set_params(SIM_BAT_MIN_PCT=50.0)  # a fresh battery: SIH's floor back at 50 %
+    _check_resumed(out, answers, steps)

@@ -153,6 +153,30 @@ def test_orbit_circles_the_centre_facing_it() -> None:
     assert track[-1][0][2] == pytest.approx(12.0, abs=1e-3)
 
 
+def test_offboard_follows_its_setpoints_and_needs_one_first() -> None:
+    cfg = VehicleConfig()
+    v = KinematicVehicle(cfg)
+    v.arm(), v.takeoff(), fly(v, 12.0)
+    assert not v.offboard() and v.mode == FlightMode.HOLD  # no setpoint yet: refused
+    target = np.array([20.0, 5.0, 15.0])
+    v.set_offboard_setpoint(target, np.zeros(3), 90.0)
+    assert v.offboard() and v.mode == FlightMode.OFFBOARD
+    track = fly(v, 20.0)
+    for _, vel, _ in track:
+        assert np.linalg.norm(vel[:2]) <= cfg.max_speed_m_s + EPS
+        assert -cfg.max_descent_m_s - EPS <= vel[2] <= cfg.max_climb_m_s + EPS
+    assert track[-1][0] == pytest.approx(target, abs=0.02)
+    assert track[-1][2] == pytest.approx(90.0, abs=0.1)
+    v.set_offboard_setpoint(target + np.array([10.0, 0.0, 0.0]), np.array([2.0, 0.0, 0.0]))
+    fly(v, 1.0)
+    assert v.pose().vel_enu_m_s[0] > 1.0
+    assert v.hold() and v.mode == FlightMode.HOLD  # leaving offboard brakes and holds
+    fly(v, 10.0)
+    held = v.pose().enu_m
+    fly(v, 5.0)
+    assert v.pose().enu_m == pytest.approx(held, abs=1e-6)
+
+
 # --- MAVLink with a bare pymavlink ground station ---
 
 

@@ -23,6 +23,7 @@ and ``replay_per_round = 0`` restores the original behaviour.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -169,6 +170,26 @@ class _Replay:
     def __len__(self) -> int:
         return len(self._events)
 
+    def to_state(self) -> dict:
+        """Plain tensors, lists and numbers (a ``weights_only`` torch file can hold them)."""
+        return {
+            "size": self.size,
+            "per_view": self.per_view,
+            "count": self._count,
+            "keys": [list(k) for k in self._events],
+            "inputs": [e.inputs for e in self._events.values()],
+            "boxes": [[torch.from_numpy(b) for b in e.boxes] for e in self._events.values()],
+        }
+
+    @classmethod
+    def from_state(cls, state: dict) -> _Replay:
+        replay = cls(int(state["size"]), bool(state["per_view"]))
+        replay._count = int(state["count"])
+        for key, inputs, boxes in zip(state["keys"], state["inputs"], state["boxes"], strict=True):
+            event = _Event(inputs, [np.asarray(b.numpy(), dtype=np.float64) for b in boxes])
+            replay._events[(str(key[0]), int(key[1]))] = event
+        return replay
+
 
 class CenterNetDetector:
     """The small CenterNet as an online detector; see the module docstring for the two modes."""
@@ -239,6 +260,25 @@ class CenterNetDetector:
         self._optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self._replay = state["replay"].copy()
         self._rng.bit_generator.state = state["rng"]
+
+    def state(self) -> dict:
+        """What training changed (:meth:`snapshot`) in plain tensors, lists and numbers, with
+        the config it applies to: a flight's resume file (``torch.save``; read back with
+        ``weights_only=True``)."""
+        state = self.snapshot()
+        state["replay"] = state["replay"].to_state()
+        state["config"] = dataclasses.asdict(self.config)
+        return state
+
+    def load_state(self, state: dict) -> None:
+        """Continue from :meth:`state`; ValueError if it was saved by another configuration."""
+        saved = state.get("config") if isinstance(state, dict) else None
+        if saved != dataclasses.asdict(self.config):
+            raise ValueError(f"the trainee state is for another detector configuration: {saved}")
+        try:
+            self.restore({**state, "replay": _Replay.from_state(state["replay"])})
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ValueError(f"malformed trainee state: {exc!r}") from None
 
     def prepare(self, views: np.ndarray) -> None:
         """Register the views and, in cached mode, compute every feature the episode will use.

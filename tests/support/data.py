@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -37,3 +38,15 @@ def space_with_subject_at(views: set[int]) -> ExplorationSpace:
         azimuths_deg=np.arange(30) * 12.0,
         visible_fraction=np.full(30, np.nan),
     )
+
+
+def steps_per_entity(path: Path) -> dict[str, list[int]]:
+    """The ``step`` values logged under each entity of a Rerun recording, sorted."""
+    import rerun as rr
+
+    steps: dict[str, list[int]] = defaultdict(list)
+    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        if "step" in batch.schema.names:
+            steps[chunk.entity_path] += batch.column("step").to_pylist()
+    return {k: sorted(v) for k, v in steps.items()}
