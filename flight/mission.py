@@ -36,7 +36,7 @@ from flight.operator import OperatorChannel, OperatorError, OperatorTimeout
 from flight.orbit_moves import Mover, orbit_moves
 from flight.preflight import prepare
 from flight.resume import apply_progress, load_progress, recording_name, save_progress
-from flight.runtime import Timings, interrupts
+from flight.runtime import ABANDONED, MissionInterrupted, Timings, interrupts, leaf
 from flight.vehicle_link import LinkLost, Pose, VehicleLink
 from orbit.coco import read_space
 from orbit.durable import write_json_atomic
@@ -46,27 +46,8 @@ from trainee.detector import DETECTION_THRESHOLD, Detections
 log = logging.getLogger(__name__)
 
 
-ABANDONED = "left to the vehicle's failsafe: the runner was forced to exit during the return"
-"""``safe_state`` after a third signal: the autopilot's own link-loss failsafe brings it home."""
-
-
-class MissionInterrupted(KeyboardInterrupt):
-    """The mission ended on a signal (SIGINT, SIGTERM or SIGHUP) after making the vehicle safe,
-    or, after a third signal, leaving it to its own failsafe; ``signum`` names the first."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _leaf(group: BaseExceptionGroup) -> BaseException:
-    """The first non-cancellation exception in a (nested) exception group."""
-    for exc in group.exceptions:
-        if isinstance(exc, BaseExceptionGroup):
-            return _leaf(exc)
-        if not isinstance(exc, asyncio.CancelledError):
-            return exc
-    return group.exceptions[0]
+FRAME_TRIES = 3
+"""Frames a step takes at most to get one within the arrival gate (see _frame_on_station)."""
 
 
 class Mission:
@@ -247,16 +228,29 @@ class Mission:
         if self.training_rounds > trained_before:
             await self._evaluate()
         with t.phase("frame_grab"):
-            assert self.mover is not None
-            await self.mover.on_station(plan.next_view)
-            nxt = await cam.frame(newer_than=time.time(), timeout=cfg.frame_timeout_s)
-        self.framed.append(self._where(step + 1, plan.next_view, link.fresh_pose()))
+            nxt = await self._frame_on_station(link, cam, step + 1, plan.next_view)
         with t.phase("tracker"):
             self.rules.finish(plan, nxt.image)
         with t.phase("logging"):
             self._log_step(link, step, frame, dets, action)
         self.completed_steps = step + 1
         return nxt
+
+    async def _frame_on_station(
+        self, link: VehicleLink, cam: CameraSource, step: int, view: int
+    ) -> Frame:
+        """A fresh frame taken with the vehicle within the arrival gate of ``view``: a frame
+        that came as it drifted out (still moving, or a wandering hover) is taken again."""
+        assert self.mover is not None
+        gate = self.config.link.arc.gate_m
+        for _ in range(FRAME_TRIES):
+            await self.mover.on_station(view)
+            frame = await cam.frame(newer_than=time.time(), timeout=self.config.frame_timeout_s)
+            where = self._where(step, view, link.fresh_pose())
+            if where["distance_m"] <= gate:
+                break
+        self.framed.append(where)
+        return frame
 
     def _log_step(
         self, link: VehicleLink, step: int, frame: Frame, dets: Detections, action: int
@@ -345,7 +339,7 @@ class Mission:
                 await self._fly(link, channel)
             except BaseException as exc:
                 # a move's TaskGroup wraps the real fault (e.g. LinkLost): record that one
-                cause = _leaf(exc) if isinstance(exc, BaseExceptionGroup) else exc
+                cause = leaf(exc) if isinstance(exc, BaseExceptionGroup) else exc
                 if isinstance(cause, CameraTimeout | StreamError):
                     # A vehicle that died takes its camera with it: the link is the fault.
                     try:
@@ -437,7 +431,7 @@ class Mission:
                         self.rejected = list(channel.rejected)
                         self.rejected_count = channel.rejected_count
         except BaseExceptionGroup as group:  # the TaskGroup's: raise what actually happened
-            raise _leaf(group) from group
+            raise leaf(group) from group
         finally:
             recording.close_recording(self.rec)
             self.write_summary()

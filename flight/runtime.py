@@ -36,6 +36,8 @@ class Timings:
                 "count": len(v),
                 "total_s": float(np.sum(v)),
                 "mean_s": float(np.mean(v)),
+                "median_s": float(np.median(v)),
+                "p95_s": float(np.percentile(v, 95)),
                 "max_s": float(np.max(v)),
             }
             for k, v in self.samples.items()
@@ -84,3 +86,26 @@ def die_with_parent() -> None:
         return
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+ABANDONED = "left to the vehicle's failsafe: the runner was forced to exit during the return"
+"""``safe_state`` after a third signal: the autopilot's own link-loss failsafe brings it home."""
+
+
+class MissionInterrupted(KeyboardInterrupt):
+    """The mission ended on a signal (SIGINT, SIGTERM or SIGHUP) after making the vehicle safe,
+    or, after a third signal, leaving it to its own failsafe; ``signum`` names the first."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def leaf(group: BaseExceptionGroup) -> BaseException:
+    """The first non-cancellation exception in a (nested) exception group."""
+    for exc in group.exceptions:
+        if isinstance(exc, BaseExceptionGroup):
+            return leaf(exc)
+        if not isinstance(exc, asyncio.CancelledError):
+            return exc
+    return group.exceptions[0]

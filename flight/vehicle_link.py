@@ -65,8 +65,9 @@ class LinkConfig:
 
     connect_timeout_s: float = 10.0
     """To discover the autopilot on the connection."""
-    health_timeout_s: float = 15.0
-    """For global position, home and armable."""
+    health_timeout_s: float = 45.0
+    """For global position, home and armable. PX4 takes 15-20 s to count a ground station as
+    back after its link-loss failsafe landed the vehicle, and refuses to arm until then."""
     command_timeout_s: float = 5.0
     """For one command's acknowledgement."""
     takeoff_timeout_s: float = 60.0

@@ -20,7 +20,6 @@ import shutil
 import signal
 import struct
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -32,7 +31,7 @@ from curiosity_cli import main
 from flight.runtime import die_with_parent
 from orbit.geometry import OrbitConfig
 from tests.support.data import read_jsonl, steps_per_entity
-from tests.support.processes import REPO, SHARED, child_env, curiosity_command
+from tests.support.processes import SHARED, Runner
 
 TARBALL = SHARED / "px4" / "px4-sitl-sih-v1.16.2.tar.zst"
 GCS_STREAM = "udpin:0.0.0.0:14550"
@@ -63,27 +62,50 @@ def _wait_for_heartbeat(timeout_s: float) -> None:
         conn.close()
 
 
+class PX4:
+    """One PX4 SITL instance 0, restartable (a power cycle: its parameters kept)."""
+
+    def __init__(self, tree: Path, gimbal: bool) -> None:
+        self.tree, self.gimbal = tree, gimbal
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self, fresh: bool = True) -> None:
+        env = {**os.environ, "PX4_FRESH": "1" if fresh else "0"}
+        env["PX4_GIMBAL"] = "1" if self.gimbal else "0"
+        with (self.tree / "px4.log").open("ab") as log:
+            self.proc = subprocess.Popen(
+                [str(self.tree / "run_px4_sih.sh")], env=env, stdout=log,
+                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent,
+            )  # fmt: skip
+        _wait_for_heartbeat(30.0)
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=5)
+        self.proc = None
+
+    def power_cycle(self) -> None:
+        """Off and on again, as after a battery swap; parameters and home are kept."""
+        self.stop()
+        self.start(fresh=False)
+
+
 @pytest.fixture()
-def px4(px4_tree: Path, request: pytest.FixtureRequest) -> Iterator[subprocess.Popen[bytes]]:
+def px4(px4_tree: Path, request: pytest.FixtureRequest) -> Iterator[PX4]:
     """A fresh PX4 instance 0 for one test; ``@pytest.mark.parametrize("px4", [True], indirect=
     True)`` starts it with PX4's gimbal module."""
-    env = {**os.environ, "PX4_FRESH": "1", "PX4_GIMBAL": "1" if request.param else "0"}
-    log = (px4_tree / "px4.log").open("ab")
-    proc = subprocess.Popen(
-        [str(px4_tree / "run_px4_sih.sh")], env=env, stdout=log, stderr=subprocess.STDOUT,
-        start_new_session=True, preexec_fn=die_with_parent,
-    )  # fmt: skip
+    autopilot = PX4(px4_tree, gimbal=bool(request.param))
     try:
-        _wait_for_heartbeat(30.0)
-        yield proc
+        autopilot.start()
+        yield autopilot
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5)
-        log.close()
+        autopilot.stop()
 
 
 def _fly(out: Path, *flags: str) -> tuple[int, dict[str, Any]]:
@@ -109,8 +131,8 @@ def _check_frames_on_px4(summary: dict[str, Any]) -> None:
 def _print_moves(what: str, summary: dict[str, Any]) -> None:
     moving = summary["timings"].get("moving")
     if moving:
-        print(f"{what}: {moving['count']} moves ({summary['orbit_moves']}), mean "
-              f"{moving['mean_s']:.2f} s, max {moving['max_s']:.2f} s")  # fmt: skip
+        print(f"{what}: {moving['count']} moves ({summary['orbit_moves']}), median "
+              f"{moving['median_s']:.2f} s, p95 {moving['p95_s']:.2f} s")  # fmt: skip
 
 
 def _set_params(**values: float | int) -> None:
@@ -206,29 +228,16 @@ def _px4_state(conn: Any) -> tuple[bool, int] | None:
     return None if armed is None or landed is None else (armed, landed)
 
 
-class Runner:
-    """``curiosity fly --sitl --px4`` in a child process, its log drained (never blocking)."""
+class PX4Runner(Runner):
+    """``curiosity fly --sitl --px4`` in a child process."""
 
     def __init__(self, out: Path, *flags: str) -> None:
-        cmd = curiosity_command("fly", "--sitl", "--px4", GCS_STREAM, *flags, "--out", str(out))
+        super().__init__("fly", "--sitl", "--px4", GCS_STREAM, *flags, "--out", str(out))
         self.out = out
-        self.proc = subprocess.Popen(
-            cmd, stderr=subprocess.PIPE, text=True, cwd=REPO, env=child_env()
-        )
-        self.lines: list[str] = []
-        self.begun = threading.Event()
-        threading.Thread(target=self._drain, daemon=True).start()
-
-    def _drain(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.append(line)
-            if "orbit begins" in line:
-                self.begun.set()
 
     def wait_for_steps(self, steps: int, timeout_s: float = 240.0) -> None:
         """Until the flight saved its progress after ``steps`` steps (a bound, not a timing)."""
-        assert self.begun.wait(timeout=timeout_s), self.lines[-5:]  # takeoff and transit
+        self.wait_for("orbit begins", timeout_s=timeout_s)  # takeoff and transit
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if (self.out / "resume.pt").exists() and _steps_done(self.out) >= steps:
@@ -281,7 +290,9 @@ def _check_resumed(out: Path, answers_before: list[dict[str, Any]], steps: int) 
     assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
     answers = read_jsonl(out / "annotations" / "answers.jsonl")
     assert answers[: len(answers_before)] == answers_before  # nothing accepted was lost
-    assert len(answers) == summary["accepted_replies"]
+    # An answer that came during the step the fault cut short stays on disk; that step is
+    # flown again, and its request asked again.
+    assert len(answers) >= summary["accepted_replies"] >= len(answers_before)
     resumed = steps_per_entity(out / "flight-resumed-1.rrd")["/camera/image"]
     assert resumed == list(range(summary["resumed_at"], steps))
     _check_frames_on_px4(summary)
@@ -298,7 +309,7 @@ def test_a_flight_cut_short_on_px4_lands_and_resumes(tmp_path: Path, px4: Any, h
     rest of the orbit."""
     out = tmp_path / how
     steps = 6
-    runner = Runner(out, "--camera-pitch", "-30", "--steps", str(steps), "--policy", "orbit")
+    runner = PX4Runner(out, "--camera-pitch", "-30", "--steps", str(steps), "--policy", "orbit")
     try:
         runner.wait_for_steps(2)
         if how == "camera":
@@ -321,6 +332,8 @@ def test_a_flight_cut_short_on_px4_lands_and_resumes(tmp_path: Path, px4: Any, h
         assert recorded == list(range(summary["steps"]))
     answers = read_jsonl(out / "annotations" / "answers.jsonl")
     assert answers, "the orbit baseline asks at its first step"
+    if how == "SIGKILL":  # PX4 stays unarmable after its link-loss landing: power it up anew
+        px4.power_cycle()
     _check_resumed(out, answers, steps)
 
 
@@ -343,5 +356,6 @@ def test_px4_battery_failsafe_ends_the_orbit_then_resume_completes_it(
     assert any("battery" in m.lower() for m in summary["autopilot_messages"])
     assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
     answers = read_jsonl(out / "annotations" / "answers.jsonl")
-    _set_params(SIM_BAT_MIN_PCT=50.0)  # a fresh battery: SIH's floor back at 50 %
+    _set_params(SIM_BAT_MIN_PCT=50.0)  # SIH's floor back at 50 %, and a fresh battery:
+    px4.power_cycle()  # PX4 stays unarmable on the drained one
     _check_resumed(out, answers, steps)
