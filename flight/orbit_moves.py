@@ -174,31 +174,17 @@ async def orbit_moves(link: VehicleLink, geo: GeoOrbit, view: int,
     """A mover for an orbit whose vehicle hovers at ``view``. Arcs switch the autopilot to
     offboard here and back to Hold on the way out (also on errors and cancellation); an
     autopilot that refuses offboard is flown with gotos, and the log says so."""
-    if config.moves == "goto":
+    mover = None if config.moves == "goto" else await _arc_mover(link, geo, view, config)
+    if mover is None:
         yield GotoMoves(link, geo, config)
         return
-    try:
-        origin = await link.local_origin()
-    except LinkError as exc:
-        log.warning("no local origin (%s): orbit moves by goto", exc)
-        yield GotoMoves(link, geo, config)
-        return
-    mover = ArcMoves(link, geo, view, config, origin)
-    await mover.send()  # PX4 takes offboard only once setpoints stream
     # A plain task, not a TaskGroup: on Python 3.11 a TaskGroup wraps the body's own errors
     # (LinkLost, AutopilotTookOver) in an ExceptionGroup, and the stream never raises anyway.
     streaming = asyncio.create_task(mover.stream(), name="offboard setpoints")
     try:
-        try:
-            await asyncio.sleep(0.2)
-            await link.start_offboard()
-            await link.wait_until(  # the mode in telemetry, before a move checks it
-                lambda: link.flight_mode == FlightMode.OFFBOARD,
-                link.config.command_timeout_s,
-                "offboard mode",
-            )
-        except LinkError as exc:
-            log.warning("offboard refused (%s): orbit moves by goto", exc)
+        refused = await _enter_offboard(link)
+        if refused is not None:
+            log.warning("offboard refused (%s): orbit moves by goto", refused)
             streaming.cancel()
             yield GotoMoves(link, geo, config)
             return
@@ -211,3 +197,34 @@ async def orbit_moves(link: VehicleLink, geo: GeoOrbit, view: int,
                     await link.hold()  # stay put while the setpoints stop
     finally:
         streaming.cancel()  # not awaited: that could swallow a cancellation of the flight
+
+
+async def _arc_mover(
+    link: VehicleLink, geo: GeoOrbit, view: int, config: ArcConfig
+) -> ArcMoves | None:
+    """The arc mover with its first setpoint sent (PX4 takes offboard only once setpoints
+    stream); None, logged, when the autopilot has no local origin to give them in."""
+    try:
+        origin = await link.local_origin()
+    except LinkError as exc:
+        log.warning("no local origin (%s): orbit moves by goto", exc)
+        return None
+    mover = ArcMoves(link, geo, view, config, origin)
+    await mover.send()
+    return mover
+
+
+async def _enter_offboard(link: VehicleLink) -> LinkError | None:
+    """Switch to offboard once a few setpoints went out, and wait until telemetry says so
+    (before a move checks the mode); the refusal, if any."""
+    try:
+        await asyncio.sleep(0.2)
+        await link.start_offboard()
+        await link.wait_until(
+            lambda: link.flight_mode == FlightMode.OFFBOARD,
+            link.config.command_timeout_s,
+            "offboard mode",
+        )
+    except LinkError as exc:
+        return exc
+    return None
