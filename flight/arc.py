@@ -119,16 +119,6 @@ class ArcProfile:
             self.phi += 0.5 * (self.omega + omega) * h
             self.omega = omega
 
-    def duration_s(self, dt: float) -> float:
-        """How long from now until the setpoint is at rest on the target (a simulation)."""
-        probe = ArcProfile.__new__(ArcProfile)
-        probe.__dict__.update(self.__dict__)
-        t = 0.0
-        while not probe.at_rest and t < 600.0:
-            probe.step(dt)
-            t += dt
-        return t
-
 
 def ring_setpoint(
     orbit: OrbitConfig, phi: float, omega: float

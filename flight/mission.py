@@ -37,7 +37,7 @@ from flight.orbit_moves import Mover, orbit_moves
 from flight.preflight import prepare
 from flight.resume import apply_progress, load_progress, recording_name, save_progress
 from flight.runtime import ABANDONED, MissionInterrupted, Timings, interrupts, leaf
-from flight.vehicle_link import LinkLost, Pose, VehicleLink
+from flight.vehicle_link import AutopilotTookOver, LinkLost, Pose, VehicleLink
 from orbit.coco import read_space
 from orbit.durable import write_json_atomic
 from orbit.space import AGENT_SIZE, ExplorationSpace
@@ -335,6 +335,7 @@ class Mission:
         link = VehicleLink(self.config.connect, self.config.link)
         async with link, asyncio.TaskGroup() as tg:
             watcher = tg.create_task(link.watch(), name="telemetry")
+            took_over = False  # the autopilot's failsafe ended the orbit: leave it be
             try:
                 await self._fly(link, channel)
             except BaseException as exc:
@@ -348,12 +349,12 @@ class Mission:
                         self.faults.append(f"{type(lost).__name__}: {lost} (camera: {cause})")
                         raise lost from exc
                 self.faults.append(f"{type(cause).__name__}: {cause}")
+                took_over = isinstance(cause, AutopilotTookOver)
                 raise
             finally:
                 try:
                     if self.safe_state != "returned and landed":
                         self.safe_state = "returning"
-                        took_over = any(f.startswith("AutopilotTookOver") for f in self.faults)
                         self.safe_state = await self._make_safe(link, took_over)
                 finally:
                     landed = getattr(link.landed, "name", None)

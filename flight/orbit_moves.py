@@ -22,7 +22,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from typing import Protocol
 
 import pymap3d
@@ -72,7 +72,8 @@ class GotoMoves:
         return await self.link.goto_and_wait(self.geo.waypoint(view))
 
     async def on_station(self, view: int) -> Pose:
-        return await within_gate(self.link, self.geo, view, self.config)
+        cfg = self.config
+        return await self.link.wait_near(self.geo.waypoint(view), cfg.gate_m, cfg.gate_deg)
 
     async def stopped_at(self, view: int) -> Pose:
         return await self.link.goto_and_wait(self.geo.waypoint(view))
@@ -126,46 +127,34 @@ class ArcMoves:
             due += dt
             await asyncio.sleep(max(0.0, due - time.monotonic()))
 
-    def _check_mode(self) -> None:
+    def _in_offboard(self) -> bool:
+        """True while the autopilot is in offboard (or has not said otherwise yet); raises
+        :class:`AutopilotTookOver` once it has left it by itself."""
         mode = self.link.flight_mode
         if mode is not None and mode != FlightMode.OFFBOARD:
             raise AutopilotTookOver(f"the autopilot left offboard for {mode.name}")
+        return True
 
     async def move_to(self, view: int) -> Pose:
         self.profile.set_target(math.radians(self.geo.orbit.azimuth_deg(view)))
         return await self.on_station(view)
 
     async def on_station(self, view: int) -> Pose:
-        return await within_gate(self.link, self.geo, view, self.config, self._check_mode)
+        cfg, wp = self.config, self.geo.waypoint(view)
+        return await self.link.wait_near(wp, cfg.gate_m, cfg.gate_deg, self._in_offboard)
 
     async def stopped_at(self, view: int) -> Pose:
         await self.move_to(view)
-        link, cfg = self.link, self.link.config
-        wp = self.geo.waypoint(view)
+        cfg, wp = self.link.config, self.geo.waypoint(view)
 
-        def stopped() -> bool:
-            self._check_mode()
-            dist, dyaw = link.error_to(wp)
-            resting = self.profile.at_rest and link.speed_m_s <= STOPPED_M_S
-            return resting and dist <= cfg.arrival_tolerance_m and dyaw <= cfg.heading_tolerance_deg
+        def resting() -> bool:
+            return (
+                self._in_offboard() and self.profile.at_rest and self.link.speed_m_s <= STOPPED_M_S
+            )
 
-        await link.wait_until(stopped, cfg.goto_timeout_s, f"a stop at view {view}")
-        return link.fresh_pose()
-
-
-async def within_gate(link: VehicleLink, geo: GeoOrbit, view: int, config: ArcConfig,
-                      check: Callable[[], None] = lambda: None) -> Pose:  # fmt: skip
-    """Wait (up to the goto timeout) until the vehicle is within ``config``'s gate of ``view``
-    (``check`` may raise meanwhile); returns the pose then."""
-    wp = geo.waypoint(view)
-
-    def arrived() -> bool:
-        check()
-        dist, dyaw = link.error_to(wp)
-        return dist <= config.gate_m and dyaw <= config.gate_deg
-
-    await link.wait_until(arrived, link.config.goto_timeout_s, f"arrival at view {view}")
-    return link.fresh_pose()
+        return await self.link.wait_near(
+            wp, cfg.arrival_tolerance_m, cfg.heading_tolerance_deg, resting, "a stop"
+        )
 
 
 @contextlib.asynccontextmanager

@@ -339,12 +339,25 @@ class VehicleLink:
         await self._command(
             "goto_location", wp.lat_deg, wp.lon_deg, wp.alt_amsl_m, wp.yaw_deg, retries=1
         )
+        return await self.wait_near(wp, cfg.arrival_tolerance_m, cfg.heading_tolerance_deg)
 
-        def arrived() -> bool:
+    async def wait_near(
+        self,
+        wp: Waypoint,
+        distance_m: float,
+        heading_deg: float,
+        also: Callable[[], bool] = lambda: True,
+        what: str = "arrival",
+    ) -> Pose:
+        """Wait (up to ``goto_timeout_s``) until the vehicle is within ``distance_m`` (3D) and
+        ``heading_deg`` of ``wp`` and ``also()`` holds (it may raise to end the wait);
+        returns the pose then."""
+
+        def near() -> bool:
             dist, dyaw = self.error_to(wp)
-            return dist <= cfg.arrival_tolerance_m and dyaw <= cfg.heading_tolerance_deg
+            return also() and dist <= distance_m and dyaw <= heading_deg
 
-        await self.wait_until(arrived, cfg.goto_timeout_s, f"arrival at view {wp.view}")
+        await self.wait_until(near, self.config.goto_timeout_s, f"{what} at view {wp.view}")
         return self.fresh_pose()
 
     async def local_origin(self) -> tuple[float, float, float]:
