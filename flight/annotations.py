@@ -2,9 +2,11 @@
 
 Each label costs the operator's attention (the resource the curiosity policy economises), so an
 accepted answer is written to disk as it arrives, in an order that makes a kill at any instant
-harmless::
+harmless. The frame stored is the camera's native frame, the one the operator was shown, and
+the box is in its pixels (the trainee's square view of it, :func:`orbit.space.trainee_view`, is
+derived and can be derived again)::
 
-    DIR/annotations/images/<step>_<request_id>.png   1. the view, written to a temp file, fsynced,
+    DIR/annotations/images/<step>_<request_id>.png   1. the frame, written to a temp file, fsynced,
                                                         renamed into place
     DIR/annotations/answers.jsonl                    2. one JSON line, flushed and fsynced: the
                                                         commit point; an answer is "accepted" once
@@ -66,9 +68,20 @@ class AnnotationLog:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def record(self, answer: OperatorAnswer, image_rgb: np.ndarray) -> dict[str, Any]:
-        """Store one accepted answer and the view it answers; returns its JSON record.
+    def record(
+        self,
+        answer: OperatorAnswer,
+        image_rgb: np.ndarray,
+        *,
+        trainee: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Store one accepted answer and the frame it answers; returns its JSON record.
 
+        ``image_rgb`` is the frame the operator was shown (the camera's native frame) and the
+        answer's box is in its pixels: both are kept as they are, never downsampled, so the
+        human's label outlives any choice of trainee resolution. ``trainee`` (``size``, ``box``:
+        the box on the trainee's square view, :func:`orbit.space.trainee_view`, None if the
+        crop cut it) is kept alongside as ``trainee_size`` and ``trainee_box``, for audit.
         When this returns, the answer is on disk (image, answers.jsonl line, annotations.json).
         """
         image = np.asarray(image_rgb)
@@ -77,7 +90,7 @@ class AnnotationLog:
         height, width = image.shape[:2]
         if answer.width and (answer.width, answer.height) != (width, height):
             raise ValueError(
-                f"answer is for a {answer.width}x{answer.height} image, view is {width}x{height}"
+                f"answer is for a {answer.width}x{answer.height} image, frame is {width}x{height}"
             )
         box = None
         if answer.visible:
@@ -101,6 +114,12 @@ class AnnotationLog:
             "height": int(height),
             "recorded_at": time.time(),
         }
+        if trainee is not None:
+            view_box = trainee.get("box")
+            entry["trainee_size"] = int(trainee["size"])
+            entry["trainee_box"] = (
+                None if view_box is None else [round(float(v), 3) for v in view_box]
+            )
         self._append_line(entry)  # 2. the commit point
         self.entries.append(entry)
         self._write_coco()  # 3. the derived COCO file

@@ -6,7 +6,9 @@ The drone and the operator share only MQTT (docs/operator_protocol.md); a person
 (``websockets``), and it holds one MQTT connection (aiomqtt) that
 
 * forwards every request and status message to every open page, and keeps the requests still
-  waiting so that a page opened late (or reloaded) gets the whole queue;
+  waiting so that a page opened late (or reloaded) gets the whole queue; the page shows each
+  request's image, the camera's native frame, at its own resolution, and boxes are drawn and
+  sent in its pixels;
 * checks each answer a page sends with the drone's own rules (:func:`orbit.protocol.parse_reply`
   and :func:`orbit.protocol.reply_box`), so a person learns at once why an answer was refused
   instead of the drone dropping it silently, then publishes it on ``<prefix>reply``. An answer

@@ -2,7 +2,9 @@
 
 Linear steps, each awaited with a timeout: connect and wait for health, check the geofence, arm,
 take off, fly to the first orbit point (yaw at the subject, gimbal at -theta); then per step grab
-a fresh frame, build the agent's state (:mod:`agent.observation`), choose an action and carry out
+a fresh frame (the camera's native frame, which the operator labels and the recording keeps;
+the trainee, the tracker and the agent see its square view, :func:`orbit.space.trainee_view`),
+build the agent's state (:mod:`agent.observation`), choose an action and carry out
 its plan under Algorithm 1's rules (:mod:`agent.steps`, the environment's own): a move flies to
 the neighbouring orbit point while the previous view's training round runs in a worker thread; a
 request asks the operator over MQTT; a stay trains on the tracked box. Then the tracker follows
@@ -40,7 +42,14 @@ from flight.runtime import ABANDONED, MissionInterrupted, Timings, interrupts, l
 from flight.vehicle_link import AutopilotTookOver, LinkLost, Pose, VehicleLink
 from orbit.coco import read_space
 from orbit.durable import write_json_atomic
-from orbit.space import AGENT_SIZE, ExplorationSpace
+from orbit.space import (
+    AGENT_SIZE,
+    TRAINEE_SIZE,
+    ExplorationSpace,
+    SquareCrop,
+    square_resized,
+    trainee_view,
+)
 from trainee.detector import DETECTION_THRESHOLD, Detections
 
 log = logging.getLogger(__name__)
@@ -74,8 +83,8 @@ class Mission:
         self.rules.reset(config.start_view)
         self.geo = GeoOrbit(*config.subject, config.orbit)
         self.space: ExplorationSpace | None = None
-        if config.eval_space is not None:
-            self.space = read_space(config.eval_space)
+        if config.eval_space is not None:  # views (and boxes) as the trainee sees them
+            self.space = square_resized(read_space(config.eval_space), TRAINEE_SIZE)
         self.timings = Timings()
         self.actions: list[str] = []
         self.visited: list[dict[str, float]] = []
@@ -124,6 +133,11 @@ class Mission:
         """The vehicle at ``view`` (see GeoOrbit.where), for the summary."""
         where = self.geo.where(view, pose.lat_deg, pose.lon_deg, pose.alt_amsl_m, pose.heading_deg)
         return {"step": step, **where}
+
+    @staticmethod
+    def _view(frame: Frame) -> np.ndarray:
+        """The trainee's square view of a native frame (what it detects, trains and tracks on)."""
+        return SquareCrop.of(frame.image, TRAINEE_SIZE).view(frame.image)
 
     def _arrived(self, step: int, view: int, pose: Pose) -> None:
         """Record where the vehicle reached ``view``."""
@@ -174,16 +188,22 @@ class Mission:
             self.faults.append(f"step {step}: operator error ({exc})")
             recording.log_event(self.rec, step, f"operator error: {exc}", "ERROR")
             return
+        # The operator labelled the native frame; the trainee learns from its view of it.
+        view, box = trainee_view(frame.image, answer.box, TRAINEE_SIZE)
         assert self.annotations is not None
-        self.annotations.record(answer, frame.image)
+        self.annotations.record(answer, frame.image, trainee={"size": TRAINEE_SIZE, "box": box})
         self.accepted += 1
         recording.log_event(
             self.rec,
             step,
             f"operator: visible={answer.visible} box={answer.box} in {answer.latency_s:.2f} s",
         )
+        if answer.box is not None and box is None:
+            text = f"the operator's box {answer.box} lies mostly outside the trainee's view"
+            log.warning("step %d: %s: trained as not visible", step, text)
+            recording.log_event(self.rec, step, f"{text}: trained as not visible", "WARN")
         with self.timings.phase("training"):
-            await asyncio.to_thread(self.rules.answer, frame.image, frame.image, answer.box)
+            await asyncio.to_thread(self.rules.answer, view, view, box)
         self.training_rounds += 1
 
     async def _move(self, step: int, plan: StepPlan, frame: Frame) -> None:
@@ -191,7 +211,7 @@ class Mission:
         assert self.mover is not None
         async with asyncio.TaskGroup() as tg:
             if plan.box is not None:
-                tg.create_task(self._train(frame.image, plan.box))
+                tg.create_task(self._train(self._view(frame), plan.box))
             with self.timings.phase("moving"):
                 pose = await self.mover.move_to(plan.next_view)
         self._arrived(step, plan.next_view, pose)
@@ -205,16 +225,19 @@ class Mission:
         frame: Frame,
     ) -> Frame:
         cfg, t = self.config, self.timings
+        crop = SquareCrop.of(frame.image, TRAINEE_SIZE)
+        image = crop.view(frame.image)
         with t.phase("detection"):
-            dets = (await asyncio.to_thread(self.detector.detect, [frame.image]))[0]
+            dets = (await asyncio.to_thread(self.detector.detect, [image]))[0]
         shown = dets.above(DETECTION_THRESHOLD)
         if channel is not None:  # for the operator console; best effort, never raises
             done = {"interactions": self.requests, "training_rounds": self.training_rounds}
             az = cfg.orbit.azimuth_deg(self.rules.view)
+            native = Detections(crop.box_to_frame(shown.boxes.reshape(-1, 4)), shown.scores)
             with t.phase("status"):
-                await channel.publish_status(frame.image, step, az, shown, ap=self.ap, **done)
+                await channel.publish_status(frame.image, step, az, native, ap=self.ap, **done)
         with t.phase("decision"):
-            action = int(self.policy.act(self._state(frame.image, shown)))
+            action = int(self.policy.act(self._state(image, shown)))
         self.actions.append(ACTION_NAMES[action])
         self._action = action
         plan = self.rules.plan(action)
@@ -224,13 +247,13 @@ class Mission:
         elif plan.moves:
             await self._move(step, plan, frame)
         elif plan.box is not None:
-            await self._train(frame.image, plan.box)
+            await self._train(image, plan.box)
         if self.training_rounds > trained_before:
             await self._evaluate()
         with t.phase("frame_grab"):
             nxt = await self._frame_on_station(link, cam, step + 1, plan.next_view)
         with t.phase("tracker"):
-            self.rules.finish(plan, nxt.image)
+            self.rules.finish(plan, self._view(nxt))
         with t.phase("logging"):
             self._log_step(link, step, frame, dets, action)
         self.completed_steps = step + 1
@@ -255,8 +278,11 @@ class Mission:
     def _log_step(
         self, link: VehicleLink, step: int, frame: Frame, dets: Detections, action: int
     ) -> None:
+        """The step's native frame, with the trainee's boxes carried back onto it."""
         rec, h, w = self.rec, *frame.image.shape[:2]
+        crop = SquareCrop.of(frame.image, TRAINEE_SIZE)
         gt = None if self.space is None else self.space.box(self._prev_view)
+        shown = dets.above(DETECTION_THRESHOLD)
         recording.log_frame(
             rec,
             step,
@@ -264,9 +290,9 @@ class Mission:
             frame.jpeg_bytes(),
             w,
             h,
-            gt,
-            self._prev_tracked,
-            dets.above(DETECTION_THRESHOLD),
+            None if gt is None else crop.box_to_frame(gt),
+            None if self._prev_tracked is None else crop.box_to_frame(self._prev_tracked),
+            Detections(crop.box_to_frame(shown.boxes.reshape(-1, 4)), shown.scores),
         )
         pose = link.pose
         if pose is not None:

@@ -1,15 +1,16 @@
 """The runner's side of the operator channel: ask a human for the subject's box over MQTT.
 
-When the curiosity policy decides to query, the drone publishes the current view as a JPEG on
-``<prefix>request`` and waits for one answer on ``<prefix>reply`` (see docs/operator_protocol.md).
-The operator is remote and fallible, and the link is shared, so everything that arrives is
-distrusted: a reply is returned only if it parses, names a request that is still waiting, and
-carries a box that :func:`trainee.boxes.validate_box` accepts for that request's image size.
-Anything else is logged, kept in :attr:`OperatorChannel.rejected`, and never reaches the trainee,
-because one bad label would poison the online detector. A silent operator costs at most
-``timeout_s``: the flight goes on without the label (:class:`OperatorTimeout`). A broker outage
-costs no more: the channel reconnects with backoff, subscribes again and re-publishes the
-requests still waiting (:class:`orbit.mqtt_session.Session`).
+When the curiosity policy decides to query, the drone publishes the current camera frame, at its
+native resolution (not the trainee's view of it), as a JPEG on ``<prefix>request`` and waits for
+one answer on ``<prefix>reply`` (see docs/operator_protocol.md). The operator is remote and
+fallible, and the link is shared, so everything that arrives is distrusted: a reply is returned
+only if it parses, names a request that is still waiting, and carries a box that
+:func:`trainee.boxes.validate_box` accepts for that request's image size. Anything else is
+logged, kept in :attr:`OperatorChannel.rejected`, and never reaches the trainee, because one bad
+label would poison the online detector. A silent operator costs at most ``timeout_s``: the
+flight goes on without the label (:class:`OperatorTimeout`). A broker outage costs no more: the
+channel reconnects with backoff, subscribes again and re-publishes the requests still waiting
+(:class:`orbit.mqtt_session.Session`).
 
 The correlation id travels in the payload, not in MQTT 5 properties, so the channel also works
 with MQTT 3.1.1 brokers such as amqtt.

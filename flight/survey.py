@@ -10,8 +10,11 @@ timeout, and a ``finally`` that brings the vehicle to a safe state whatever happ
 3. arm, take off, point the gimbal at -theta;
 4. per view: fly to the orbit point (nose at the subject), set the gimbal, let the vehicle and
    gimbal settle, take the first frame received after that, and record where the vehicle was;
-5. write the orbit as a scene directory (orbit.coco) with every view ``annotated: false``, so
-   that nobody mistakes "not yet looked at" for "no subject" before the operator has answered;
+5. write the orbit as a scene directory (orbit.coco) of the camera's native frames, at its own
+   resolution and aspect (the operator labels them, and the boxes are stored, in their pixels;
+   readers that need the trainee's views make them with ``orbit.space.square_resized``), every
+   view ``annotated: false``, so that nobody mistakes "not yet looked at" for "no subject"
+   before the operator has answered;
 6. return and land.
 
 ``DIR/survey.json`` is written on success and on failure (views flown, faults, the final

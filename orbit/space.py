@@ -16,6 +16,9 @@ import numpy as np
 
 AGENT_SIZE = 84
 """Side of the square image in the agent's state (the paper's 84x84)."""
+TRAINEE_SIZE = 128
+"""Side of the trainee's square views. Cameras give larger native frames, which the operator
+labels; :func:`trainee_view` is the one rule that turns them (and their boxes) into views."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -23,7 +26,9 @@ class ExplorationSpace:
     """All ``N`` views of one orbit, in view order (view ``i`` is at ``azimuths_deg[i]``)."""
 
     views: np.ndarray
-    """(N, H, W, 3) uint8 RGB images at the trainee's resolution."""
+    """(N, H, W, 3) uint8 RGB images: a rendered scene's at the trainee's resolution, a recorded
+    orbit's (a survey, the SITL camera's space) the camera's native frames, of which
+    :func:`square_resized` makes the trainee's views."""
     boxes: np.ndarray
     """(N, 4) float64 subject boxes, x0 y0 x1 y1 in pixels of ``views``; a NaN row: no subject."""
     azimuths_deg: np.ndarray
@@ -57,7 +62,7 @@ class ExplorationSpace:
 
     @property
     def image_size(self) -> tuple[int, int]:
-        """(height, width) of the trainee-resolution views."""
+        """(height, width) of the views."""
         return int(self.views.shape[1]), int(self.views.shape[2])
 
     @property
@@ -83,49 +88,125 @@ class ExplorationSpace:
         return out
 
 
-def square_resized(
-    space: ExplorationSpace, size: int = 128, min_kept: float = 0.5
-) -> ExplorationSpace:
-    """The space with every view centre-cropped to a square and area-resized to ``size``.
+@dataclass(frozen=True)
+class SquareCrop:
+    """The one rule from a camera's native frame to the trainee's square view, and back.
 
-    The trainee and the agent work on square views at one resolution (the simulator's 128 px),
-    but a real camera records 16:9 frames at its own resolution. Cropping the centre keeps the
-    orbit geometry (the camera is aimed at the subject, so it sits at the centre) and the square
-    FOV the orbit assumes; INTER_AREA averages pixels rather than aliasing them when shrinking.
-    Boxes move with the crop and are clipped to it; one that keeps less than ``min_kept`` of its
-    area inside the crop becomes "no subject", as an operator shown the cropped view would say.
-    A space already ``size`` x ``size`` is returned unchanged.
+    The trainee and the agent work on square views at one resolution (:data:`TRAINEE_SIZE`),
+    but a camera records frames at its own resolution and aspect (the simulated camera renders
+    256 px, a real one 16:9). The view is the centred square of side ``min(height, width)``,
+    area-resized to ``size``: cropping the centre keeps the orbit geometry (the camera is aimed
+    at the subject, so it sits at the centre) and the square FOV the orbit assumes; INTER_AREA
+    averages pixels rather than aliasing them when shrinking. The operator labels the native
+    frame; :meth:`box_to_view` carries that box onto the view, :meth:`box_to_frame` carries the
+    trainee's boxes (detections, the track) back onto the frame to show them there.
+    """
+
+    height: int
+    width: int
+    size: int = TRAINEE_SIZE
+    """Side of the view."""
+
+    def __post_init__(self) -> None:
+        if min(self.height, self.width, self.size) < 1:
+            raise ValueError(f"sizes must be >= 1, got {self.height}x{self.width} -> {self.size}")
+
+    @staticmethod
+    def of(image: np.ndarray, size: int = TRAINEE_SIZE) -> SquareCrop:
+        """The crop of an (H, W, ...) frame."""
+        return SquareCrop(int(image.shape[0]), int(image.shape[1]), size)
+
+    @property
+    def side(self) -> int:
+        """Side of the centred square cut from the frame, in frame pixels."""
+        return min(self.height, self.width)
+
+    @property
+    def origin(self) -> tuple[int, int]:
+        """(x0, y0): the square's top-left corner in frame pixels."""
+        return (self.width - self.side) // 2, (self.height - self.side) // 2
+
+    @property
+    def scale(self) -> float:
+        """View pixels per frame pixel."""
+        return self.size / self.side
+
+    @property
+    def identity(self) -> bool:
+        """The frame already is a view: nothing to crop or resize."""
+        return self.height == self.width == self.size
+
+    def view(self, image: np.ndarray) -> np.ndarray:
+        """The trainee's (size, size, 3) view of ``image`` (``image`` itself if it is one)."""
+        if tuple(image.shape[:2]) != (self.height, self.width):
+            raise ValueError(f"image is {image.shape[:2]}, crop is for {self.height, self.width}")
+        if self.identity:
+            return image
+        (x0, y0), side = self.origin, self.side
+        square = np.ascontiguousarray(image[y0 : y0 + side, x0 : x0 + side])
+        return cv2.resize(square, (self.size, self.size), interpolation=cv2.INTER_AREA)
+
+    def box_to_view(self, box: np.ndarray | Any, min_kept: float = 0.5) -> np.ndarray | None:
+        """An x0 y0 x1 y1 box in frame pixels, in view pixels: moved with the crop, clipped to
+        it and scaled; None where less than ``min_kept`` of its area is inside the crop (as an
+        operator shown the cropped view would say "not visible")."""
+        b = np.asarray(box, dtype=np.float64).reshape(4)
+        if np.isnan(b).any():
+            return None
+        x0, y0 = self.origin
+        moved = b - np.array([x0, y0, x0, y0], dtype=np.float64)
+        clipped = np.clip(moved, 0.0, float(self.side))
+        area = (b[2] - b[0]) * (b[3] - b[1])
+        kept = (clipped[2] - clipped[0]) * (clipped[3] - clipped[1])
+        if area > 0 and kept >= min_kept * area and min(clipped[2:] - clipped[:2]) > 0:
+            return clipped * self.scale
+        return None
+
+    def box_to_frame(self, boxes: np.ndarray | Any) -> np.ndarray:
+        """Boxes in view pixels ((4,) or (K, 4)), in frame pixels (the inverse of the view's
+        resize and crop; the crop is the whole view, so no clipping is needed)."""
+        b = np.asarray(boxes, dtype=np.float64)
+        x0, y0 = self.origin
+        return b / self.scale + np.array([x0, y0, x0, y0], dtype=np.float64)
+
+
+def trainee_view(
+    image: np.ndarray,
+    box: np.ndarray | Any | None = None,
+    size: int = TRAINEE_SIZE,
+    min_kept: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A native frame (and a box in its pixels) as the trainee sees them: the view and the box
+    in view pixels (None for no box, or one that the crop cuts, see :meth:`SquareCrop.
+    box_to_view`). The one rule, shared by the flight and every reader of recorded scenes."""
+    crop = SquareCrop.of(image, size)
+    return crop.view(image), None if box is None else crop.box_to_view(box, min_kept)
+
+
+def square_resized(
+    space: ExplorationSpace, size: int = TRAINEE_SIZE, min_kept: float = 0.5
+) -> ExplorationSpace:
+    """The space with every view made the trainee's (:class:`SquareCrop`, :func:`trainee_view`):
+    centre-cropped to a square and area-resized to ``size``, boxes moved, clipped and scaled
+    with it; one that keeps less than ``min_kept`` of its area inside the crop becomes "no
+    subject". A space already ``size`` x ``size`` is returned unchanged.
     """
     if size < 1:
         raise ValueError(f"size must be >= 1, got {size}")
     h, w = space.image_size
-    if h == w == size:
+    crop = SquareCrop(h, w, size)
+    if crop.identity:
         return space
-    side = min(h, w)
-    x0, y0 = (w - side) // 2, (h - side) // 2
-    views = np.stack(
-        [
-            cv2.resize(
-                np.ascontiguousarray(v[y0 : y0 + side, x0 : x0 + side]),
-                (size, size),
-                interpolation=cv2.INTER_AREA,
-            )
-            for v in space.views
-        ]
-    )
+    views = np.stack([crop.view(v) for v in space.views])
     boxes = np.full_like(space.boxes, np.nan)
     for i, b in enumerate(space.boxes):
-        if np.isnan(b[0]):
-            continue
-        moved = b - np.array([x0, y0, x0, y0], dtype=np.float64)
-        clipped = np.clip(moved, 0.0, float(side))
-        area = (b[2] - b[0]) * (b[3] - b[1])
-        kept = (clipped[2] - clipped[0]) * (clipped[3] - clipped[1])
-        if area > 0 and kept >= min_kept * area and min(clipped[2:] - clipped[:2]) > 0:
-            boxes[i] = clipped * (size / side)
+        mapped = crop.box_to_view(b, min_kept)
+        if mapped is not None:
+            boxes[i] = mapped
+    x0, y0 = crop.origin
     metadata = {
         **space.metadata,
-        "square_resized": {"from_hw": [h, w], "crop_xy_side": [x0, y0, side], "size": size},
+        "square_resized": {"from_hw": [h, w], "crop_xy_side": [x0, y0, crop.side], "size": size},
     }
     return ExplorationSpace(
         views=views,

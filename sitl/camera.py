@@ -35,6 +35,12 @@ _MAX_PITCH_DEG = 89.9
 """Renderer.render uses a fixed world-up vector, which is the no-roll camera up for any pitch
 short of straight down; clamping keeps the view matrix defined at the nadir."""
 BOUNDARY = "curiosityframe"
+NATIVE_SIZE = 256
+"""Default frame side: larger than the trainee's 128 px, as a real camera's frame is, so the
+flight's native-frame path (label the frame, train on its view) is the one every SITL flight
+takes. Rendering and encoding one frame takes about 9 ms at 128 px, 32 ms at 256, 48 ms at 320
+and 122 ms at 512 (one core, seed 1): 512 cannot keep the 10 fps stream, and 256 leaves two
+thirds of a core to the runner and the trainee on a small laptop and downsamples exactly 2:1."""
 
 
 class VehiclePose(Protocol):
@@ -77,8 +83,9 @@ class SimCameraConfig:
     origin_lon: float
     origin_alt_amsl: float
     """Altitude AMSL of the ground at the subject, metres."""
-    size: int = 128
-    """Square image side in pixels (128 for the fast trainee, 300 for SSD)."""
+    size: int = NATIVE_SIZE
+    """Square image side in pixels: the camera's native frame, which the operator labels and
+    truth boxes are in; the flight side downsamples it to the trainee's 128 px view."""
     fov_deg: float = OrbitConfig().fov_deg
     fps: float = 10.0
     """Background render rate; the stream carries each rendered frame once."""

@@ -20,6 +20,13 @@ def add_sitl_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=non_negative_int, default=0, help="scene seed")
     p.add_argument("--gcs-port", type=positive_int, default=None, help="ground station UDP port")
     p.add_argument("--camera-port", type=non_negative_int, default=0, help="MJPEG HTTP port")
+    p.add_argument(
+        "--camera-size",
+        type=positive_int,
+        default=None,
+        metavar="PX",
+        help="side of the camera's native frames (default 256; the trainee sees 128 px views)",
+    )
     p.add_argument("--mqtt-host", default=None, help="broker for the simulated operator")
     p.add_argument("--mqtt-port", type=positive_int, default=1883)
     p.add_argument("--mission-id", default="mission", help="operator topic namespace")
@@ -63,6 +70,8 @@ def run_sitl(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     if not args.clock_rate > 0:
         parser.error("--clock-rate must be > 0")
+    if args.camera_size is not None and not 16 <= args.camera_size <= 1024:
+        parser.error(f"--camera-size must be in [16, 1024] px, got {args.camera_size}")
     return serve(
         SitlConfig(
             seed=args.seed,
@@ -71,6 +80,7 @@ def run_sitl(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             subject_alt_amsl=args.subject_alt,
             gcs_port=args.gcs_port,
             camera_port=args.camera_port,
+            **({} if args.camera_size is None else {"camera_size": args.camera_size}),
             mqtt_host=args.mqtt_host,
             mqtt_port=args.mqtt_port,
             mission_id=args.mission_id,

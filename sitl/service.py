@@ -32,7 +32,7 @@ import pymap3d
 from orbit.geometry import OrbitConfig
 from orbit.protocol import PASSWORD_ENV, SECRET_ENV, USER_ENV
 from scenes.world import SceneConfig, generate_scene
-from sitl.camera import SimCamera, SimCameraConfig
+from sitl.camera import NATIVE_SIZE, SimCamera, SimCameraConfig
 from sitl.mavlink_vehicle import MavlinkVehicle
 from sitl.operator import SimulatedOperator, SimulatedOperatorConfig
 from sitl.px4_pose import AutopilotPoseSource
@@ -57,7 +57,9 @@ class SitlConfig:
     """UDP port the ground station listens on (None: a free one)."""
     camera_port: int = 0
     """HTTP port of the MJPEG stream (0: a free one)."""
-    camera_size: int = 128
+    camera_size: int = NATIVE_SIZE
+    """Side of the camera's native frames (and of the exploration space written, in pixels
+    of those frames); readers downsample to the trainee's view."""
     camera_fps: float = 10.0
     mqtt_host: str | None = None
     """Broker of the simulated operator; None runs no operator."""

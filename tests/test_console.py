@@ -114,9 +114,10 @@ def test_flight_trains_on_the_box_drawn_in_the_console(tmp_path: Path, page: Any
         wait_pending(page, 1, timeout_s=60.0)  # jump7 asks at step 0; the simulated one is silent
         page.wait_for_function("document.getElementById('stat-step').textContent === '0'")
         assert page.inner_text("#queue-count") == "1 waiting"
-        assert page.evaluate("current.request.width") == 128  # shown at 4x: scale matters
+        # The camera's native 256 px frame (not the trainee's 128 px view), shown at 2x.
+        assert page.evaluate("[current.request.width, current.request.height]") == [256, 256]
         truth = read_space(out / "space").box(0)  # box the subject, as a person would
-        frac = (0.2, 0.25, 0.8, 0.7) if truth is None else tuple(v / 128 for v in truth)
+        frac = (0.2, 0.25, 0.8, 0.7) if truth is None else tuple(v / 256 for v in truth)
         dragged = drag(page, frac[:2], frac[2:])
         page.screenshot(path=str(tmp_path / "console.png"), full_page=True)
         page.click("#send-box")
@@ -127,7 +128,9 @@ def test_flight_trains_on_the_box_drawn_in_the_console(tmp_path: Path, page: Any
     assert summary["accepted_replies"] == 1 and summary["rejected_replies"] == []
     (answer,) = read_jsonl(out / "annotations/answers.jsonl")
     assert answer["operator"] == "alice" and answer["visible"] and answer["step"] == 0
-    np.testing.assert_allclose(answer["box"], dragged, atol=0.5)
+    np.testing.assert_allclose(answer["box"], dragged, atol=0.5)  # native pixels, kept
+    assert (answer["width"], answer["height"], answer["trainee_size"]) == (256, 256, 128)
+    np.testing.assert_allclose(answer["trainee_box"], np.array(dragged) / 2, atol=0.5)
     # The operator's label trained the detector (the round right after the answer), then AP.
     assert summary["training_rounds"] >= 1 and len(summary["ap"]) >= 2
     assert summary["timings"]["status"]["count"] == 2
@@ -185,6 +188,32 @@ def test_malformed_answer_refused_with_reason_then_valid_one_accepted(
     np.testing.assert_allclose(answer.box, dragged, atol=0.5)
     assert len(channel.rejected) == rejected_before  # the drone never saw the bad ones
     assert [r[0].split(":")[0] for r in console.refused[-2:]] == ["bad box", "malformed JSON"]
+
+
+@pytest.mark.slow
+def test_a_full_hd_frame_is_shown_whole_and_boxed_in_its_own_pixels(drone: Any, page: Any) -> None:
+    """A native frame larger than the panel keeps its resolution on the canvas (the browser
+    scales it down): the box dragged on it, and the detections drawn on it, are its pixels."""
+    channel, console, bg = drone
+    image = view(1920, 1080)
+    dets = Detections(np.array([[640.0, 270.0, 960.0, 540.0]]), np.array([0.9]))
+    status = channel.publish_status(
+        image, 3, 36.0, dets, interactions=0, training_rounds=0, ap=None
+    )
+    assert bg.submit(status).result(5)
+    asked = bg.submit(channel.request(image, 3, 36.0, 30))
+    open_console(page, console.url)
+    wait_pending(page, 1)
+    sizes = "[c.width, c.height, c.getBoundingClientRect().width, c.className]"
+    canvas = page.evaluate(f"(c => {sizes})(document.getElementById('request-canvas'))")
+    assert canvas[:2] == [1920, 1080] and canvas[2] < 1920 and "large" in canvas[3].split()
+    page.wait_for_function("document.getElementById('view-canvas').width === 1920")
+    dragged = drag(page, (1 / 3, 1 / 4), (1 / 2, 1 / 2))  # the red block of view()
+    page.click("#send-box")
+    answer = asked.result(5)
+    assert (answer.width, answer.height) == (1920, 1080)
+    np.testing.assert_allclose(answer.box, dragged, atol=1.5)  # a screen px is 2 frame px
+    np.testing.assert_allclose(answer.box, [640, 270, 960, 540], atol=3.0)
 
 
 def tiny_space(n: int = 3, w: int = 96, h: int = 72) -> ExplorationSpace:

@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+import cv2
+import numpy as np
 import pytest
 
 from agent.idle import IdleConfig
@@ -80,6 +82,13 @@ def test_fly_sitl_embedded_broker(tmp_path: Path) -> None:
     answers = _answers(out)
     assert len(answers) == summary["accepted_replies"] == summary["interactions"]
     assert len(list((out / "annotations" / "images").iterdir())) == len(answers)
+    # The operator labelled the camera's native 256 px frame; the trainee got its 128 px view.
+    for a in answers:
+        assert (a["width"], a["height"], a["trainee_size"]) == (256, 256, 128), a
+        stored = cv2.imread(str(out / "annotations" / a["file_name"]))
+        assert stored is not None and stored.shape == (256, 256, 3)
+        if a["box"] is not None:
+            np.testing.assert_allclose(a["trainee_box"], np.array(a["box"]) / 2, atol=1e-3)
     assert summary["safe_state"] == "returned and landed"
     assert summary["final"] == {"armed": False, "landed": "ON_GROUND"}
     _check_orbit(summary)

@@ -388,6 +388,41 @@ def test_recover_rebuilds_coco_from_answers(tmp_path: Path) -> None:
         restored.record(make_answer(4, [1.0, 1.0, 5.0, 5.0]), view(0)[:100])
 
 
+def test_the_annotation_log_keeps_the_native_frame_and_its_pixels(
+    mosquitto: MosquittoBroker, tmp_path: Path
+) -> None:
+    """A 1280x720 frame goes to the operator as it is; the answer's box, in its pixels, is kept
+    with the frame, undownsampled, beside the box the trainee's 128 px view got."""
+    from orbit.space import trainee_view
+
+    native = [700.0, 250.0, 900.0, 500.0]
+    cfg, sim = configs(mosquitto.port, "native")
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    frame[250:500, 700:900] = (200, 40, 40)
+
+    async def main() -> OperatorAnswer:
+        async with SimulatedOperator(sim, {3: native}.get), OperatorChannel(cfg) as channel:
+            return await channel.request(frame, 0, 0.0, 3)
+
+    answer = run(main())
+    assert (answer.width, answer.height) == (1280, 720)
+    np.testing.assert_allclose(answer.box, native)
+    view_, box = trainee_view(frame, answer.box)
+    store = AnnotationLog(tmp_path)
+    store.record(answer, frame, trainee={"size": 128, "box": box})
+    (entry,) = AnnotationLog(tmp_path).entries  # as reopened from disk
+    assert (entry["width"], entry["height"], entry["box"]) == (1280, 720, native)
+    k = 128 / 720  # the centred 720 px square from x = 280, at 128 px
+    expected = [(700 - 280) * k, 250 * k, (900 - 280) * k, 500 * k]
+    assert entry["trainee_size"] == 128
+    np.testing.assert_allclose(entry["trainee_box"], expected, atol=1e-3)
+    stored = cv2.imread(str(tmp_path / "annotations" / entry["file_name"]))
+    assert stored is not None and stored.shape == (720, 1280, 3)
+    assert view_.shape == (128, 128, 3)
+    with pytest.raises(ValueError, match="1280x720 image, frame is 128x128"):
+        store.record(answer, view_)  # the answer is for the native frame, not the view
+
+
 def test_a_broker_restart_is_ridden_through_by_both_sides() -> None:
     """The broker goes away mid-mission and comes back on the same port: the channel and the
     simulated operator reconnect by themselves, and a request made during the outage is

@@ -24,7 +24,7 @@ from curiosity_cli import main
 from flight.broker import free_port
 from orbit.coco import RecordingError, read_space, set_annotation, write_space
 from orbit.geometry import OrbitConfig
-from orbit.space import ExplorationSpace, square_resized
+from orbit.space import ExplorationSpace, SquareCrop, square_resized, trainee_view
 
 ORBIT = OrbitConfig()
 CLOCK_RATE = "12"
@@ -73,7 +73,9 @@ def test_survey_flies_every_view_and_lands(surveyed: dict[str, Any]) -> None:
 def test_surveyed_views_match_the_simulators_rendered_views(surveyed: dict[str, Any]) -> None:
     views = read_space(surveyed["dir"], require_annotated=False).views.astype(np.int16)
     truth = surveyed["truth"].views.astype(np.int16)
-    assert views.shape == truth.shape == (30, 128, 128, 3)
+    # The camera's native frames (256 px), not the trainee's 128 px views of them.
+    assert views.shape == truth.shape == (30, 256, 256, 3)
+    assert {(img["width"], img["height"]) for img in surveyed["doc"]["images"]} == {(256, 256)}
     same = np.abs(views - truth).mean(axis=(1, 2, 3))
     opposite = np.abs(views - np.roll(truth, 15, axis=0)).mean(axis=(1, 2, 3))  # 180 deg away
     assert (same < 0.3 * opposite).all(), (same.round(1), opposite.round(1))
@@ -99,7 +101,10 @@ def test_unannotated_survey_is_refused_then_evaluates_once_annotated(
             set_annotation(scene, view + 1, truth.box(view), operator="sitl truth")
     set_annotation(scene, 18, truth.box(17), operator="sitl truth")
     loaded = read_space(scene)
-    assert np.allclose(loaded.boxes, truth.boxes, equal_nan=True, atol=1e-3)
+    assert np.allclose(loaded.boxes, truth.boxes, equal_nan=True, atol=1e-3)  # native pixels
+    shown = square_resized(loaded)  # what evaluate replays: the trainee's views of them
+    assert shown.views.shape == (30, 128, 128, 3)
+    assert np.allclose(shown.boxes, truth.boxes / 2, equal_nan=True, atol=1e-3)
     assert main(evaluate) == 0
     assert "| jump7 |" in capsys.readouterr().out
     table = (tmp_path / "eval" / "table.md").read_text()
@@ -187,6 +192,39 @@ def test_square_resized_crops_the_centre_and_moves_boxes() -> None:
     assert out.metadata["square_resized"]["crop_xy_side"] == [20, 0, 120]
     square = _space(np.zeros((2, 128, 128, 3), np.uint8), [None, None])
     assert square_resized(square, 128) is square
+
+
+@pytest.mark.parametrize(
+    ("hw", "native_box", "view_box"),
+    [
+        # the SITL camera's 256 px frame: exactly half
+        ((256, 256), [40.0, 60.0, 200.0, 180.0], [20.0, 30.0, 100.0, 90.0]),
+        # a 720p frame: the centred 720 px square (x from 280) at 128/720
+        ((720, 1280), [600.0, 200.0, 760.0, 440.0], [v * 8 / 45 for v in (320, 200, 480, 440)]),
+    ],
+)
+def test_a_box_drawn_on_a_native_frame_lands_on_the_trainee_view(
+    hw: tuple[int, int], native_box: list[float], view_box: list[float]
+) -> None:
+    """The operator's box, drawn in the camera frame's pixels, covers the same pixels of the
+    trainee's 128 px view as the subject it was drawn around."""
+    h, w = hw
+    frame = np.zeros((h, w, 3), np.uint8)
+    x0, y0, x1, y1 = (int(v) for v in native_box)
+    frame[y0:y1, x0:x1] = 255  # the subject, exactly where the operator boxed it
+    view, box = trainee_view(frame, np.array(native_box))
+    assert view.shape == (128, 128, 3) and box is not None
+    np.testing.assert_allclose(box, view_box, atol=1e-9)
+    ys, xs = np.nonzero(view[..., 0] > 127)  # where the subject is in the view
+    np.testing.assert_allclose([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], box, atol=1.0)
+    crop = SquareCrop.of(frame)
+    np.testing.assert_allclose(crop.box_to_frame(box), native_box, atol=1e-9)  # and back
+    np.testing.assert_allclose(crop.box_to_frame(np.stack([box, box])), [native_box] * 2)
+    assert trainee_view(frame)[1] is None
+    if w > h:  # a box mostly in the margin the crop cuts away: "not visible" to the trainee
+        assert trainee_view(frame, np.array([0.0, 0.0, 300.0, 100.0]))[1] is None
+    square = trainee_view(view, box)  # a view already is one: unchanged
+    assert square[0] is view and np.allclose(square[1], box)
 
 
 def test_recorded_scenes_of_any_size_load_at_the_trainees_size(tmp_path: Path) -> None:
