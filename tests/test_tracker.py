@@ -1,15 +1,17 @@
-"""Tests of the KCF box tracker on synthetic 128 px scenes."""
+"""Tests of the box tracker: its failure rules on synthetic 128 px scenes, its backends and label
+checks on rendered orbits and the real photo ring."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
 from trainee.boxes import BoxError, iou
-from trainee.tracker import Tracker, TrackerConfig
+from trainee.tracker import KINDS, Tracker, TrackerConfig
 
 SIZE = 128
 
@@ -56,7 +58,7 @@ def occlude(view: np.ndarray, box: np.ndarray, margin: int = 15) -> np.ndarray:
     return out
 
 
-def start(side: int, x: int = 30, y: int = 30, **config: float) -> Tracker:
+def start(side: int, x: int = 30, y: int = 30, **config: float | str) -> Tracker:
     tracker = Tracker(TrackerConfig(**config))
     view, box = scene(x, y, side)
     tracker.init(view, box)
@@ -79,8 +81,8 @@ def test_tracks_a_moving_subject(side: int) -> None:
     assert tracker.active
 
 
-def test_keeps_the_operator_box_size_and_sub_pixel_position() -> None:
-    tracker = Tracker()
+def test_kcf_keeps_the_operator_box_size_and_sub_pixel_position() -> None:
+    tracker = Tracker(TrackerConfig(kind="kcf"))
     view, _ = scene(40, 40, 20)
     tracker.init(view, [40.3, 39.8, 60.6, 60.1])
     box = tracker.update(scene(42, 41, 20)[0])
@@ -88,15 +90,16 @@ def test_keeps_the_operator_box_size_and_sub_pixel_position() -> None:
     np.testing.assert_allclose(box[2:] - box[:2], [20.3, 20.3])
 
 
-def test_reports_occlusion_and_stays_failed() -> None:
-    tracker = start(24)
+@pytest.mark.parametrize("kind", KINDS)
+def test_reports_occlusion_and_stays_failed(kind: str) -> None:
+    tracker = start(24, kind=kind)
     for k in range(1, 4):
         assert tracker.update(scene(30 + 2 * k, 30 + k, 24)[0]) is not None
     view, truth = scene(38, 34, 24)
     assert tracker.update(occlude(view, truth)) is None
     assert not tracker.active
     assert tracker.box is None
-    assert tracker.failure and "detect_thresh" in tracker.failure
+    assert tracker.failure
     # The subject reappears, but a lost track is not re-acquired without a new init.
     assert tracker.update(scene(40, 35, 24)[0]) is None
     assert tracker.update(scene(40, 35, 24)[0]) is None
@@ -117,7 +120,7 @@ def test_reports_a_subject_that_disappears(side: int) -> None:
 def test_fails_before_the_box_leaves_the_image(detect_thresh: float) -> None:
     # At 0.2 KCF's response gives out first; at 0.0 only the visible-fraction guard stops it.
     side = 20
-    tracker = start(side, x=90, y=50, detect_thresh=detect_thresh)
+    tracker = start(side, x=90, y=50, kind="kcf", detect_thresh=detect_thresh)
     for x in range(94, 140, 4):
         view, truth = scene(x, 50, side)
         box = tracker.update(view)
@@ -136,7 +139,7 @@ def test_follows_a_subject_that_changes_appearance() -> None:
     # The orbiting drone sees the subject turn and its lighting change: the default t_tr must
     # not mistake that for occlusion.
     side = 24
-    tracker = start(side)
+    tracker = start(side, max_updates=15)
     for k in range(1, 16):
         view, truth = scene(30 + 2 * k, 30 + k, side)
         patch = subject(side)
@@ -215,8 +218,144 @@ def test_rejects_bad_views() -> None:
         {"max_upscale": 0},
         {"max_jump": 0.0},
         {"min_visible_fraction": 0.0},
+        {"kind": "mosse"},
+        {"psr_threshold": -0.1},
+        {"nano_min_score": 1.5},
+        {"max_updates": 0},
+        {"appearance": "hog"},
+        {"min_appearance": 1.5},
+        {"max_scale_step": 0.9},
+        {"max_scale_step": 2.0, "max_scale_total": 1.5},
     ],
 )
-def test_config_validation(config: dict[str, float]) -> None:
+def test_config_validation(config: dict[str, object]) -> None:
     with pytest.raises(ValueError):
         TrackerConfig(**config)
+
+
+# --- Backends and label checks on rendered orbits and the real photo ring ---------------------
+
+RING = Path("/work/shared/data/rings/dino_ring")
+
+
+@pytest.fixture(scope="module")
+def orbit() -> tuple[np.ndarray, np.ndarray]:
+    """A rendered orbit's views and subject boxes (NaN rows: subject not visible)."""
+    from scenes.scene import render_orbit
+    from scenes.world import SceneConfig
+
+    space = render_orbit(SceneConfig(), 7001).space
+    return space.views, space.boxes
+
+
+@pytest.fixture(scope="module")
+def ring() -> tuple[np.ndarray, np.ndarray]:
+    """The real photo ring at the trainee's 128 px."""
+    if not RING.is_dir():
+        pytest.skip(f"{RING} is not on this machine")
+    from orbit.coco import read_space
+    from orbit.space import square_resized
+
+    space = square_resized(read_space(RING), 128)
+    return space.views, space.boxes
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("source", ["orbit", "ring"])
+def test_each_backend_follows_a_box_to_the_next_view(
+    kind: str, source: str, request: pytest.FixtureRequest
+) -> None:
+    views, boxes = request.getfixturevalue(source)
+    tracker = Tracker(TrackerConfig(kind=kind))
+    tracker.init(views[1], boxes[1])
+    box = tracker.update(views[2])
+    assert box is not None, tracker.failure
+    assert iou(box, boxes[2]) > 0.5
+    assert tracker.active
+
+
+@pytest.mark.parametrize("kind", ["csrt", "nano"])
+def test_scaling_backends_follow_a_shrinking_subject(
+    kind: str, ring: tuple[np.ndarray, np.ndarray]
+) -> None:
+    # The drone backing off: the view zoomed out about its centre, 6% a step. KCF keeps the
+    # operator's size; CSRT and Nano must shrink the box with the subject.
+    views, boxes = ring
+    tracker = Tracker(TrackerConfig(kind=kind))
+    tracker.init(views[0], boxes[0])
+    for k in range(1, 6):
+        zoom = 0.94**k
+        warp = cv2.getRotationMatrix2D((SIZE / 2, SIZE / 2), 0.0, zoom)
+        view = cv2.warpAffine(views[0], warp, (SIZE, SIZE))
+        truth = (boxes[0] - SIZE / 2) * zoom + SIZE / 2
+        box = tracker.update(view)
+        assert box is not None, f"lost at step {k}: {tracker.failure}"
+    assert iou(box, truth) > 0.6
+    assert (box[2] - box[0]) < 0.9 * (boxes[0][2] - boxes[0][0])
+
+
+def blanked(view: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """``view`` with the subject's box painted over in the colour of the ground around it."""
+    out = view.copy()
+    x0, y0, x1, y1 = (round(float(v)) for v in box)
+    around = np.concatenate([view[max(0, y0 - 8) : y0, x0:x1], view[y1 : y1 + 8, x0:x1]])
+    out[y0:y1, x0:x1] = np.median(around.reshape(-1, 3), axis=0).astype(np.uint8)
+    return out
+
+
+def test_appearance_check_ends_a_track_moved_off_the_subject(
+    orbit: tuple[np.ndarray, np.ndarray],
+) -> None:
+    views, boxes = orbit
+    gone = blanked(views[1], boxes[1])
+    # With its own score threshold off, Nano hands out a box on the empty ground...
+    unchecked = Tracker(TrackerConfig(kind="nano", nano_min_score=0.0, appearance="none"))
+    unchecked.init(views[0], boxes[0])
+    assert unchecked.update(gone) is not None
+    # ...which the appearance check refuses, and the track stays ended.
+    tracker = Tracker(TrackerConfig(kind="nano", nano_min_score=0.0, appearance="hist"))
+    tracker.init(views[0], boxes[0])
+    assert tracker.update(views[1]) is not None
+    tracker.init(views[0], boxes[0])
+    assert tracker.update(gone) is None
+    assert not tracker.active
+    assert tracker.failure and "unlike the operator's box" in tracker.failure
+    assert tracker.update(views[1]) is None
+    # The default settings refuse it too.
+    default = Tracker()
+    default.init(views[0], boxes[0])
+    assert default.update(gone) is None
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_max_updates_ends_a_track(kind: str, ring: tuple[np.ndarray, np.ndarray]) -> None:
+    views, boxes = ring
+    tracker = Tracker(TrackerConfig(kind=kind, max_updates=3))
+    tracker.init(views[0], boxes[0])
+    for k in range(1, 4):
+        box = tracker.update(views[k])
+        assert box is not None, tracker.failure
+        assert iou(box, boxes[k]) > 0.5
+    assert tracker.update(views[4]) is None
+    assert tracker.failure and "max_updates" in tracker.failure
+    tracker.init(views[4], boxes[4])  # a new operator box starts the count again
+    assert tracker.update(views[5]) is not None
+
+
+def test_shape_check_ends_a_track_whose_box_changes_size(
+    ring: tuple[np.ndarray, np.ndarray],
+) -> None:
+    views, boxes = ring
+    tracker = Tracker(TrackerConfig(kind="nano", max_scale_step=1.0, max_scale_total=1.0))
+    tracker.init(views[0], boxes[0])
+    for k in range(1, 6):
+        if tracker.update(views[k]) is None:
+            break
+    assert tracker.failure and ("scale changed" in tracker.failure or "aspect" in tracker.failure)
+
+
+def test_missing_nano_model_names_the_file(tmp_path: Path) -> None:
+    missing = tmp_path / "nanotrackv2_backbone_sim.onnx"
+    with pytest.raises(FileNotFoundError, match=str(missing)):
+        Tracker(TrackerConfig(kind="nano", nano_backbone=missing))
+    Tracker(TrackerConfig(kind="kcf", nano_backbone=missing))  # only Nano reads the files
