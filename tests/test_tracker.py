@@ -359,3 +359,20 @@ def test_missing_nano_model_names_the_file(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=str(missing)):
         Tracker(TrackerConfig(kind="nano", nano_backbone=missing))
     Tracker(TrackerConfig(kind="kcf", nano_backbone=missing))  # only Nano reads the files
+
+
+def test_a_reused_nano_tracker_matches_a_fresh_one(orbit: tuple[np.ndarray, np.ndarray]) -> None:
+    # Tracker keeps one Nano network across labels; a new label must not inherit the old track.
+    views, boxes = orbit
+    reused = Tracker(TrackerConfig(kind="nano"))
+    reused.init(views[5], boxes[5])
+    for k in range(6, 9):
+        reused.update(views[k])
+    reused.init(views[1], boxes[1])
+    fresh = Tracker(TrackerConfig(kind="nano"))
+    fresh.init(views[1], boxes[1])
+    for k in range(2, 5):
+        a, b = reused.update(views[k]), fresh.update(views[k])
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            np.testing.assert_allclose(a, b)

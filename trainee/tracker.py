@@ -12,11 +12,12 @@ the required label quality.
 A tracker's own confidence does not say whether it is still on the subject: on a SITL survey
 KCF reported a live track for 190 steps after drifting off it, and each step trained the
 detector on the wrong box. So every box is checked before it is returned
-(:mod:`trainee.track_checks`): a cap on updates since the operator's box, the box content's
-similarity to what the operator boxed, plausible scale and aspect changes, no implausible jump,
-and most of the box inside the image. A failing check ends the track; after a failure the
-tracker stays failed until :meth:`Tracker.init` is called again, because a label the tracker
-lost once must come from the operator, not from a re-acquired guess.
+(:mod:`trainee.track_checks`): the backend's own score, a cap on updates since the operator's
+box, the box content's similarity to what the operator boxed, plausible scale and aspect
+changes, no implausible jump, and most of the box inside the image. A failing check ends the
+track; after a failure the tracker stays failed until :meth:`Tracker.init` is called again,
+because a label the tracker lost once must come from the operator, not from a re-acquired
+guess.
 
 Details of the OpenCV 5.1 bindings that shape this wrapper:
 
@@ -228,6 +229,7 @@ class _Nano(_Kcf):
 
     def init(self, image: np.ndarray, rect: tuple[int, int, int, int]) -> bool:
         self._t.init(image, rect)
+        self.score = 1.0
         return True
 
     def update(self, image: np.ndarray) -> tuple[bool, tuple[float, float, float, float]]:
@@ -266,6 +268,7 @@ class Tracker:
             _model_file(self.config.nano_backbone, NANO_BACKBONE)
             _model_file(self.config.nano_neckhead, NANO_NECKHEAD)
         self._backend: _Backend | None = None
+        self._nano: _Nano | None = None
         self._box: Box | None = None  # float box, unclipped, in view pixels
         self._box0: Box | None = None  # the validated init box
         self._rect0 = np.zeros(4)  # the backend's initial (x, y, w, h) in upscaled pixels
@@ -317,7 +320,13 @@ class Tracker:
         self._scale = s = max(1, scale)
         x, y = round(valid[0] * s), round(valid[1] * s)
         rect = (x, y, max(1, round(valid[2] * s) - x), max(1, round(valid[3] * s) - y))
-        backend = _BACKENDS[self.config.kind](self.config)
+        if self.config.kind == "nano":
+            # One network per Tracker: re-initialising it gives the same boxes as a fresh one
+            # (checked) and skips reloading both ONNX files and OpenCV's warnings at each label.
+            self._nano = self._nano or _Nano(self.config)
+            backend: _Backend = self._nano
+        else:
+            backend = _BACKENDS[self.config.kind](self.config)
         if not backend.init(self._prepare(view), rect):
             self.failure = f"{self.config.kind} could not train on the initial view"
             logger.debug("not tracking: %s", self.failure)
