@@ -99,6 +99,22 @@ def add_pretrain_arguments(p: argparse.ArgumentParser) -> None:
         help="scenes the size prior is fitted on, after the pretraining scenes (0: no prior)",
     )
     p.add_argument(
+        "--coco",
+        type=str,
+        help="COCO128-style folder of real photos to pretrain on (e.g. ../shared/data/coco128)",
+    )
+    p.add_argument(
+        "--raccoon",
+        type=str,
+        help="raccoon-set folder of real photos to pretrain on (e.g. ../shared/data/raccoon)",
+    )
+    p.add_argument(
+        "--trunk",
+        type=str,
+        help="real-image shufflenet_v2_x0_5 weights for the backbone (default: the packaged copy)",
+    )
+    p.add_argument("--photo-crops", type=non_negative_int, help="random crops per photo")
+    p.add_argument(
         "--size-prior-only",
         action="store_true",
         help="fit only the size prior for the weights already in --out, and add it to that file",
@@ -115,13 +131,14 @@ def run_pretrain(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     import torch
 
     from scenes.pretraining import PretrainDataConfig, add_size_prior, run_pretraining
+    from trainee.photos import PhotoError
     from trainee.pretrain import PretrainConfig
     from trainee.size_prior import SizePriorConfig
     from trainee.weights import BUILTIN, WeightsError
 
     torch.set_num_threads(2)
     optimisation = given_values(args, ("steps", "view_weight"))
-    data = given_values(args, ("scenes", "prior_scenes"))
+    data = given_values(args, ("scenes", "prior_scenes", "coco", "raccoon", "trunk", "photo_crops"))
     config = PretrainDataConfig(
         **data,
         pretrain=PretrainConfig(seed=args.seed, **optimisation),
@@ -132,10 +149,13 @@ def run_pretrain(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
             parser.error("--size-prior-only needs --prior-scenes of at least 1")
         try:
             path = add_size_prior(config, args.out or BUILTIN)
-        except WeightsError as exc:
+        except (WeightsError, PhotoError) as exc:
             parser.error(str(exc))
     else:
-        path = run_pretraining(config, args.out or BUILTIN)
+        try:
+            path = run_pretraining(config, args.out or BUILTIN)
+        except (WeightsError, PhotoError) as exc:
+            parser.error(str(exc))
     print(path)
     return 0
 
@@ -145,7 +165,17 @@ BENCH_FLAGS = ("detectors", "repeats", "seed", "threads")
 
 def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.description = "Benchmark a component; prints medians as JSON on stdout."
-    p.add_argument("component", choices=["trainee"], help="what to benchmark")
+    p.add_argument(
+        "component",
+        choices=["trainee", "photos"],
+        help="trainee: what a training step costs; photos: the base model on real photos",
+    )
+    photos = p.add_argument_group("photos (scenes.bench_photos.PhotoBenchConfig)")
+    photos.add_argument("--coco", help="COCO128-style folder: class-agnostic AP50 on val2017")
+    photos.add_argument("--rings", nargs="+", default=[], help="recorded scenes: P_0 on each")
+    photos.add_argument(
+        "--weights", nargs="+", default=["builtin"], help="base weights files to compare"
+    )
     add_config_flags(
         p,
         BenchConfig,
@@ -158,6 +188,9 @@ def run_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from scenes.bench import bench_trainee
     from trainee.factory import DETECTORS
 
+    if args.component == "photos":
+        return run_bench_photos(args, parser)
+
     try:
         config = BenchConfig(**given_values(args, BENCH_FLAGS))
     except ValueError as exc:
@@ -166,4 +199,21 @@ def run_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if unknown or not config.detectors:
         parser.error(f"--detectors: unknown {unknown or 'none given'}; choose from {DETECTORS}")
     print(json.dumps(bench_trainee(config), indent=2))
+    return 0
+
+
+def run_bench_photos(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from orbit.coco import RecordingError
+    from scenes.bench_photos import PhotoBenchConfig, bench_photos
+
+    try:
+        config = PhotoBenchConfig(
+            coco=args.coco,
+            rings=tuple(args.rings),
+            weights=tuple(args.weights),
+            threads=args.threads or PhotoBenchConfig.threads,
+        )
+        print(json.dumps(bench_photos(config), indent=2))
+    except (ValueError, RecordingError, OSError) as exc:  # PhotoError, WeightsError too
+        parser.error(str(exc).splitlines()[0])
     return 0

@@ -1,8 +1,11 @@
-"""Builds the base detector's training set from procedural scenes and runs pretraining.
+"""Builds the base detector's training set from procedural scenes and real photographs, and
+runs pretraining.
 
 It lives in ``scenes`` because it joins the world generator and the trainee, which knows nothing
-of ours. Pretraining scenes use seeds from their own range (``scenes.seeds.SEED_OFFSET``) so that
-they never coincide with the scenes the agent is trained or evaluated on.
+of ours. The photographs come from folders the caller names (COCO128 and the raccoon set in
+``shared/data``); nothing at run time needs them, only this reproduction of the shipped
+weights. Pretraining scenes use seeds from their own range (``scenes.seeds.SEED_OFFSET``) so
+that they never coincide with the scenes the agent is trained or evaluated on.
 """
 
 from __future__ import annotations
@@ -18,10 +21,12 @@ from tqdm import tqdm
 from scenes.scene import RenderedOrbit, render_orbit
 from scenes.seeds import SEED_OFFSET
 from scenes.world import OBSTACLES, SUBJECTS, SceneConfig
-from trainee.centernet import Backbone, Head
-from trainee.pretrain import PretrainConfig, PretrainData, pretrain
+from trainee.backbone import Backbone
+from trainee.centernet import Head
+from trainee.photos import Photo, photo_views, read_csv_boxes, read_yolo
+from trainee.pretrain import PretrainConfig, PretrainData, augmented_copy, pretrain
 from trainee.size_prior import SizePrior, SizePriorConfig, centre_samples, fit_size_prior
-from trainee.weights import BUILTIN, load_centernet, save_centernet
+from trainee.weights import BUILTIN, TRUNK, load_centernet, load_trunk, save_centernet
 
 log = logging.getLogger(__name__)
 
@@ -46,13 +51,29 @@ class PretrainDataConfig:
     """View size in pixels (must match the trainee's)."""
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     """The optimisation itself."""
-    prior_scenes: int = 600
+    prior_scenes: int = 150
     """Scenes, after the pretraining scenes in the same seed range, whose object centres the
-    size prior is fitted on (0: no prior). 600 scenes are about 180,000 centres. On 40
-    held-out scenes the subjects' boxes it draws at their centre cells had a mean IoU with
-    the truth of 0.793 when fitted on 300 scenes and 0.801 on 600."""
+    size prior is fitted on (0: no prior), beside the photo centres. With the render-only
+    backbone, 300 scenes gave the subjects' boxes at their centre cells a mean IoU of 0.793
+    with the truth on 40 held-out scenes and 600 scenes 0.801; the shipped real-image model
+    uses 150 (about 45,000 centres, with 18,000 from photos) to keep pretraining near 10
+    minutes on two cores."""
     size_prior: SizePriorConfig = field(default_factory=SizePriorConfig)
     """The size prior's fit."""
+    trunk: str = str(TRUNK)
+    """Real-image ``shufflenet_v2_x0_5`` weights the backbone's trunk starts from (and keeps):
+    the packaged copy of FastestDet's COCO-trained backbone (``trainee/weights/README.md``)."""
+    coco: str | None = None
+    """A COCO128-style folder (``images/train2017`` and ``object_detection/labels/train2017``,
+    YOLO labels; every object a positive), or None."""
+    raccoon: str | None = None
+    """The raccoon set's folder (``data/train_labels.csv`` and ``images/``), or None."""
+    photo_crops: int = 3
+    """Random square crops per photo, beside its letterboxed whole (``trainee.photos``)."""
+    prior_photo_copies: int = 8
+    """Augmented copies of each photo view whose object centres the size prior is fitted on,
+    beside the render scenes: the renders' subjects are 10-60 px, the photos' up to the
+    whole view."""
 
 
 def _render(config: PretrainDataConfig, i: int) -> RenderedOrbit:
@@ -73,8 +94,32 @@ def _labelled(config: PretrainDataConfig, boxes: np.ndarray) -> np.ndarray:
     return ok
 
 
+def read_photos(config: PretrainDataConfig) -> list[Photo]:
+    """The training photographs of the folders the config names (none: an empty list)."""
+    photos: list[Photo] = []
+    if config.coco:
+        root = Path(config.coco)
+        photos += read_yolo(
+            root / "images" / "train2017", root / "object_detection" / "labels" / "train2017"
+        )
+    if config.raccoon:
+        root = Path(config.raccoon)
+        photos += read_csv_boxes(root / "data" / "train_labels.csv", root / "images")
+    return photos
+
+
+def build_photo_views(config: PretrainDataConfig) -> tuple[np.ndarray | None, list[np.ndarray]]:
+    """The photos as square views with their boxes (None when the config names no folder)."""
+    photos = read_photos(config)
+    if not photos:
+        return None, []
+    rng = np.random.default_rng((config.pretrain.seed, 7))
+    return photo_views(photos, config.image_size, config.photo_crops, rng, config.min_box_px)
+
+
 def build_data(config: PretrainDataConfig) -> PretrainData:
-    """Render the pretraining scenes; every visible object of every view is a labelled box."""
+    """Render the pretraining scenes, every visible object of every view a labelled box, and
+    add the photo views."""
     images, boxes, kinds, colours, instances, scenes = [], [], [], [], [], []
     for i in tqdm(range(config.scenes), desc="render", unit="scene", mininterval=2.0):
         orbit = _render(config, i)
@@ -89,7 +134,17 @@ def build_data(config: PretrainDataConfig) -> PretrainData:
             colours.append(rgb[ok])
             instances.append(i * MAX_OBJECTS + np.flatnonzero(ok))
             scenes.append(i)
-    return PretrainData(np.stack(images), boxes, kinds, colours, instances, np.array(scenes))
+    photos, photo_boxes = build_photo_views(config)
+    return PretrainData(
+        np.stack(images), boxes, kinds, colours, instances, np.array(scenes), photos, photo_boxes
+    )
+
+
+def base_backbone(config: PretrainDataConfig) -> Backbone:
+    """A backbone whose trunk holds the config's real-image weights."""
+    backbone = Backbone()
+    load_trunk(backbone, Path(config.trunk))
+    return backbone
 
 
 def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
@@ -100,11 +155,11 @@ def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
         len(data.images),
         sum(len(b) for b in data.boxes),
     )
-    backbone, head, summary = pretrain(data, config.pretrain)
-    del data
+    backbone, head, summary = pretrain(data, config.pretrain, base_backbone(config))
     prior = None
     if config.prior_scenes:
-        prior, summary["size_prior"] = run_size_prior(config, backbone)
+        prior, summary["size_prior"] = run_size_prior(config, backbone, data)
+    del data
     meta = {
         **summary,
         "scenes": config.scenes,
@@ -112,16 +167,38 @@ def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
         "image_size": config.image_size,
         "seed": config.pretrain.seed,
         "view_weight": config.pretrain.view_weight,
+        "trunk": Path(config.trunk).name,
+        "coco": config.coco is not None,
+        "raccoon": config.raccoon is not None,
+        "photo_crops": config.photo_crops,
     }
     return save_centernet(backbone, head, out, meta, prior)
 
 
-def run_size_prior(config: PretrainDataConfig, backbone: Backbone) -> tuple[SizePrior, dict]:
+def run_size_prior(
+    config: PretrainDataConfig, backbone: Backbone, data: PretrainData | None = None
+) -> tuple[SizePrior, dict]:
     """Fit the size prior on ``backbone``'s features of the ``prior_scenes`` scenes that follow
-    the pretraining scenes. Scene by scene, so only the object centres stay in memory."""
+    the pretraining scenes, and of augmented copies of the photo views (``data``'s, or read
+    anew). Scene by scene, so only the object centres stay in memory."""
     inputs, targets = [], []
     first = config.scenes
     backbone.eval()
+    photos, photo_boxes = (
+        (data.photos, data.photo_boxes or []) if data is not None else build_photo_views(config)
+    )
+    if photos is not None:
+        rng = np.random.default_rng((config.pretrain.seed, 8))
+        images, boxes = list(photos), list(photo_boxes)  # the views, then augmented copies
+        for _ in range(config.prior_photo_copies - 1):
+            for view, view_boxes in zip(photos, photo_boxes, strict=True):
+                image, moved, _ = augmented_copy(view, view_boxes, rng, config.pretrain)
+                images.append(image)
+                boxes.append(moved)
+        for i in tqdm(range(0, len(images), 256), desc="photo centres", unit="batch"):
+            x, y = centre_samples(backbone, np.stack(images[i : i + 256]), boxes[i : i + 256])
+            inputs.append(x)
+            targets.append(y)
     for i in tqdm(range(first, first + config.prior_scenes), desc="render", unit="scene"):
         orbit = _render(config, i)
         boxes = [b[_labelled(config, b)] for b in orbit.object_boxes]

@@ -10,9 +10,8 @@ from scenes.pretraining import PretrainDataConfig, add_size_prior
 from scenes.scene import render_orbit
 from scenes.world import SceneConfig
 from tests.support.rendering import Rendered
+from trainee.backbone import FEATURES, Backbone
 from trainee.centernet import (
-    FEATURES,
-    Backbone,
     Head,
     channels_last,
     decode,
@@ -114,7 +113,10 @@ def test_held_sizes_come_from_the_prior_and_learnt_sizes_from_the_head(space) ->
     """Training does not depend on the prior, so two detectors, with and without it, train
     alike: the same scores always, the prior's boxes while sizes are held, and the same boxes
     once the replay holds boxes on ``box_views`` views."""
-    dets = [CenterNetDetector(CenterNetConfig(size_prior=p, box_views=3)) for p in (True, False)]
+    dets = [
+        CenterNetDetector(CenterNetConfig(size_prior=p, box_views=3, size_from_label=False))
+        for p in (True, False)
+    ]
     visible = [v for v in range(30) if space.box(v) is not None]
     for det in dets:
         det.reset(5)

@@ -1,10 +1,10 @@
 """A small CenterNet: the network behind the fast trainee, its targets, losses and decoding.
 
 Why CenterNet: a detector whose output is a per-cell heatmap plus per-cell box size is linear
-in its last layers, so it can be split into a frozen backbone, whose stride-8 features of an
-episode's views are computed once, and a light head that is all that online training touches.
-The same network also runs whole, end to end, as the naive reference the fast path is measured
-against.
+in its last layers, so it can be split into a frozen backbone (``trainee/backbone.py``), whose
+stride-8 features of an episode's views are computed once, and a light head that is all that
+online training touches. The same network also runs whole, end to end, as the naive
+reference the fast path is measured against.
 """
 
 from __future__ import annotations
@@ -16,43 +16,12 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (torch's convention)
 from torch import nn
 
-STRIDE = 8
-"""Input pixels per feature cell."""
-FEATURES = 64
-"""Channels of the backbone's output."""
+from trainee.backbone import FEATURES, STRIDE
+
 HEAD_HIDDEN = 16
 """Hidden width of each output branch of the head; online cost is linear in it."""
 PRIOR = 0.1
 """Initial heatmap probability, as in CenterNet's bias initialisation."""
-
-
-def _block(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
-    # GroupNorm, not BatchNorm: online rounds train on batches of a handful of copies of one view.
-    return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, stride=stride, padding=dilation, dilation=dilation, bias=False),
-        nn.GroupNorm(8, cout),
-        nn.ReLU(inplace=True),
-    )
-
-
-class Backbone(nn.Module):
-    """RGB (B, 3, H, W) in [0, 1] -> features (B, 64, H/8, W/8)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        # Cheap early layers (most pixels, least meaning), width where the cells are few.
-        self.layers = nn.Sequential(
-            _block(3, 16, 2),
-            _block(16, 32, 2),
-            _block(32, 32),
-            _block(32, FEATURES, 2),
-            _block(FEATURES, FEATURES),
-            _block(FEATURES, FEATURES, dilation=2),  # context: a subject is 2-6 cells wide
-            _block(FEATURES, FEATURES, dilation=3),
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layers(x)
 
 
 class Head(nn.Module):

@@ -42,12 +42,13 @@ from trainee.augment import (
     random_affine,
     transform_box,
 )
+from trainee.backbone import Backbone
 from trainee.boxes import validate_box
 from trainee.centernet import (
     STRIDE,
-    Backbone,
     Head,
     box_loss,
+    centre_cell,
     channels_last,
     decode,
     focal_loss,
@@ -81,13 +82,29 @@ class CenterNetConfig:
     """Gradient steps per training round."""
     lr: float = 2e-3
     """Adam learning rate of online training."""
-    box_views: int = 10
+    box_views: int | None = None
     """Views with a box that the replay must hold before online rounds train the head's
-    box-size branch; until then it keeps the pretrained size regression (0: train it from the
-    first label). Sizes learnt from one labelled view fit that view and come out wrong where
-    the subject turns: with one label, most views the trainee missed had a detection on the
-    subject at an IoU of 0.3-0.5. The pretrained regression sizes whatever object a peak is
-    on; from labels all round the orbit, learnt sizes beat it."""
+    box-size branch and detection uses it (0: from the first label; None: never, the base
+    sizes scaled by ``size_from_label`` draw every box). Sizes learnt from one labelled view
+    fit that view and come out wrong where the subject turns, and tracked boxes are less
+    exact than the operator's: with the real-image base model, one box, 20 stays and a
+    30-view tracked sweep, the learnt branch (switched on at 30 views) ended at AP 0.79-0.86
+    on the real ring where the calibrated base sizes kept 0.99-1.00, and at 0.42-0.61 on
+    rendered orbits where they kept 0.85-0.87 (docs/experiments/2026-12-18-real-trainee.md)."""
+    size_from_label: bool = True
+    """While the box branch is held (``box_views``), scale the base sizes to the subject: add
+    the mean, over the replay's boxed events, of each label's log width and height minus the
+    base sizes at its centre cell. One operator box then sets the scale of every detection,
+    at any subject size (``size_tolerance`` keeps one label's noise out). Before it, the base
+    sizes (fitted to the renders' 10-60 px objects) drew a subject filling the frame at a
+    third of its size, and no detection reached IoU 0.5 until 10 views carried a box."""
+    size_tolerance: float = 0.2
+    """How far (log width and height) the base sizes miss at one view of a subject they are
+    right about on average: the spread measured on rendered orbits (0.1-0.2, up to 0.5 where a
+    subject turns). ``size_from_label`` ignores that much of the labels' mean residual, less
+    as labels accumulate; a bias of 0.34 (a 24 px subject on a real ring) still moves every
+    box. Without it, one label's own noise went into every view: one-box AP on renders fell
+    by up to 0.4."""
     size_prior: bool = True
     """While sizes are held (``box_views``), draw the boxes with the base weights' size prior
     (``trainee/size_prior.py``: the sizes read from each cell's 3x3 neighbourhood) instead of
@@ -114,8 +131,10 @@ class CenterNetConfig:
             raise ValueError("copies, steps_per_round and top_k must be >= 1")
         if not self.lr > 0.0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.box_views < 0:
-            raise ValueError(f"box_views must be >= 0, got {self.box_views}")
+        if self.box_views is not None and self.box_views < 0:
+            raise ValueError(f"box_views must be >= 0 or None, got {self.box_views}")
+        if self.size_tolerance < 0.0:
+            raise ValueError(f"size_tolerance must be >= 0, got {self.size_tolerance}")
         if self.replay_size < 0 or self.replay_per_round < 0:
             raise ValueError("replay_size and replay_per_round must be >= 0")
         if self.replay_keep not in ("recent", "per_view"):
@@ -132,6 +151,10 @@ class _Event:
     """Cached features (copies, h, w, C) in cached mode, images (copies, 3, H, W) in full mode."""
     boxes: list[np.ndarray]
     """Per copy a (0 or 1, 4) array: the label as it lands on that copy."""
+    size_residual: np.ndarray | None = None
+    """(2,) log width and log height of the label minus the sizes the base model draws at its
+    centre cell (on the view itself): how much larger or smaller this subject is than the base
+    model thinks. None for a "no subject" event."""
 
 
 class _Replay:
@@ -162,6 +185,18 @@ class _Replay:
         """Remembered events whose label is a box (on their first copy, the view itself)."""
         return sum(1 for e in self._events.values() if len(e.boxes[0]))
 
+    def size_offset(self, tolerance: float) -> np.ndarray:
+        """(2,) the correction that scales the base model's boxes to this subject: the mean size
+        residual of the remembered boxed events, shrunk towards zero by ``tolerance / sqrt(n)``
+        for n events (soft thresholding; zeros when there are none). The base sizes miss by
+        about ``tolerance`` at any one view, so one label's residual is mostly that view's
+        noise unless it is larger: only a bias beyond the noise moves every box."""
+        residuals = [e.size_residual for e in self._events.values() if e.size_residual is not None]
+        if not residuals:
+            return np.zeros(2)
+        mean, noise = np.mean(residuals, axis=0), tolerance / np.sqrt(len(residuals))
+        return np.sign(mean) * np.maximum(np.abs(mean) - noise, 0.0)
+
     def copy(self) -> _Replay:
         other = _Replay(self.size, self.per_view)
         other._events, other._count = OrderedDict(self._events), self._count
@@ -179,14 +214,25 @@ class _Replay:
             "keys": [list(k) for k in self._events],
             "inputs": [e.inputs for e in self._events.values()],
             "boxes": [[torch.from_numpy(b) for b in e.boxes] for e in self._events.values()],
+            "size_residuals": [
+                None if e.size_residual is None else torch.from_numpy(e.size_residual)
+                for e in self._events.values()
+            ],
         }
 
     @classmethod
     def from_state(cls, state: dict) -> _Replay:
         replay = cls(int(state["size"]), bool(state["per_view"]))
         replay._count = int(state["count"])
-        for key, inputs, boxes in zip(state["keys"], state["inputs"], state["boxes"], strict=True):
-            event = _Event(inputs, [np.asarray(b.numpy(), dtype=np.float64) for b in boxes])
+        rows = zip(
+            state["keys"], state["inputs"], state["boxes"], state["size_residuals"], strict=True
+        )
+        for key, inputs, boxes, residual in rows:
+            event = _Event(
+                inputs,
+                [np.asarray(b.numpy(), dtype=np.float64) for b in boxes],
+                None if residual is None else np.asarray(residual.numpy(), dtype=np.float64),
+            )
             replay._events[(str(key[0]), int(key[1]))] = event
         return replay
 
@@ -323,15 +369,30 @@ class CenterNetDetector:
                 moved = [
                     transform_box(box, m, image.shape[:2], aug.min_box_fraction) for m in matrices
                 ]
-                return _Event(feats, [_as_rows(b) for b in moved])
+                residual = None if box is None else self._size_residual([int(view)], feats[:1], box)
+                return _Event(feats, [_as_rows(b) for b in moved], residual)
         else:
             image = _check_view(view)
         images, moved = augment_batch(image, box, k, self._rng, aug)
         inputs = to_tensor(images)
-        if self.cached:
-            with torch.no_grad():
+        residual = None
+        with torch.no_grad():
+            if self.cached:
                 inputs = channels_last(self.backbone(inputs))
-        return _Event(inputs, [_as_rows(b) for b in moved])
+            if box is not None:  # the view itself is copy 0
+                first = inputs[:1] if self.cached else channels_last(self.backbone(inputs[:1]))
+                residual = self._size_residual([view], first, box)
+        return _Event(inputs, [_as_rows(b) for b in moved], residual)
+
+    @torch.no_grad()
+    def _size_residual(
+        self, items: list[View], features: torch.Tensor, box: np.ndarray
+    ) -> np.ndarray:
+        """The label's log size minus the base sizes at its centre cell (``_Event``)."""
+        base = self._base_sizes(items, features)[0]  # (h, w, 4)
+        ix, iy = centre_cell(box, tuple(base.shape[:2]))
+        target = np.log(np.maximum(np.asarray(box[2:]) - np.asarray(box[:2]), 1.0) / STRIDE)
+        return target - base[iy, ix, :2].double().numpy()
 
     def training_round(self, view: View, box: np.ndarray | None) -> float:
         image = self._prepared(int(view)) if isinstance(view, int | np.integer) else view
@@ -370,7 +431,8 @@ class CenterNetDetector:
     def _sizes_learnt(self) -> bool:
         """Whether the replay holds boxes on enough views (``box_views``) for online rounds to
         train the box branch, and detection to use it."""
-        return self._replay.boxed_views() >= self.config.box_views
+        views = self.config.box_views
+        return views is not None and self._replay.boxed_views() >= views
 
     def _step(self, learn_sizes: bool) -> None:
         """One Adam step; without ``learn_sizes`` the box branch keeps its weights (until the
@@ -393,14 +455,24 @@ class CenterNetDetector:
         with torch.inference_mode():
             features = self._view_features(items)
             heat, reg = self.head(features)
-            if self.size_prior is not None and not self._sizes_learnt():
-                reg = self._prior(items, features)
+            if not self._sizes_learnt():
+                reg = self._base_sizes(items, features, reg)
+                if self.config.size_from_label:
+                    offset = self._replay.size_offset(self.config.size_tolerance)
+                    offset = torch.from_numpy(offset).to(reg.dtype)
+                    reg = reg.clone()
+                    reg[..., :2] += offset
             decoded = decode(heat, reg, self.config.top_k, threshold)
         return [Detections(b, s) for b, s in decoded]
 
-    def _prior(self, items: list[View], features: torch.Tensor) -> torch.Tensor:
-        """The size prior on ``features`` of ``items``, from the episode's cache where it can."""
-        assert self.size_prior is not None
+    def _base_sizes(
+        self, items: list[View], features: torch.Tensor, reg: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The sizes drawn while the box branch is held: the size prior on ``features`` of
+        ``items`` (from the episode's cache where it can), else the head's own box branch
+        (``reg``, computed here if not given)."""
+        if self.size_prior is None:
+            return self.head(features)[1] if reg is None else reg
         cache = self._prior_boxes
         if cache is not None and all(isinstance(v, int | np.integer) for v in items):
             idx = [int(v) for v in items]

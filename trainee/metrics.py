@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from trainee.boxes import iou_matrix
 from trainee.detector import Detections
 
 
@@ -142,3 +143,34 @@ def average_precision(
     if pr.precision.size == 0:
         return 0.0
     return voc_ap(pr.precision, pr.recall)
+
+
+def multi_object_ap(
+    detections: Sequence[Detections], gt_boxes: Sequence[np.ndarray], iou_threshold: float = 0.5
+) -> float:
+    """VOC AP of class-agnostic detections against images with any number of objects each
+    (``gt_boxes[i]``, (k, 4)): how well a base model finds "any object" in photos such as
+    COCO's. Greedy matching in descending score order, each true box matched at most once;
+    the same all-points interpolation as :func:`voc_ap`. No true box anywhere gives 0.0."""
+    n_gt = sum(len(g) for g in gt_boxes)
+    records = []  # (score, image, detection index)
+    for i, d in enumerate(detections):
+        records += [(float(s), i, j) for j, s in enumerate(d.scores)]
+    if n_gt == 0 or not records:
+        return 0.0
+    records.sort(key=lambda r: -r[0])
+    ious = [
+        iou_matrix(d.boxes, np.asarray(g, dtype=np.float64).reshape(-1, 4))
+        for d, g in zip(detections, gt_boxes, strict=True)
+    ]
+    taken = [np.zeros(len(g), dtype=bool) for g in gt_boxes]
+    hits = np.zeros(len(records), dtype=bool)
+    for r, (_, i, j) in enumerate(records):
+        if not len(gt_boxes[i]):
+            continue
+        row = np.where(taken[i], -1.0, ious[i][j])
+        best = int(np.argmax(row))
+        if row[best] >= iou_threshold:
+            taken[i][best] = hits[r] = True
+    tp = np.cumsum(hits)
+    return voc_ap(tp / np.arange(1, len(records) + 1), tp / n_gt)

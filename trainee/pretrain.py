@@ -29,10 +29,9 @@ from torch import nn
 from tqdm import tqdm
 
 from trainee.augment import AugmentConfig, apply_affine, colour_jitter, random_affine, transform_box
+from trainee.backbone import FEATURES, Backbone
 from trainee.centernet import (
-    FEATURES,
     STRIDE,
-    Backbone,
     Head,
     box_loss,
     centre_cell,
@@ -49,7 +48,7 @@ log = logging.getLogger(__name__)
 class PretrainConfig:
     """Offline pretraining of the base detector."""
 
-    steps: int = 6000
+    steps: int = 3000
     """Gradient steps."""
     batch_size: int = 16
     """Images per step."""
@@ -74,6 +73,10 @@ class PretrainConfig:
     """Softmax temperature of the consistency loss."""
     embedding: int = 32
     """Width of the projection the consistency loss compares (discarded afterwards)."""
+    photos_per_batch: int = 8
+    """Real photo views (``PretrainData.photos``) added to each batch of renders: the
+    detection loss sees both, the auxiliary losses only the renders (photos carry no kind,
+    colour or second view). Without photos the base model found nothing on a real ring."""
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 2 or self.embedding < 1:
@@ -83,6 +86,8 @@ class PretrainConfig:
                 f"need view_weight >= 0 and temperature > 0, got {self.view_weight}, "
                 f"{self.temperature}"
             )
+        if self.photos_per_batch < 0:
+            raise ValueError(f"photos_per_batch must be >= 0, got {self.photos_per_batch}")
         if self.view_weight > 0.0 and self.batch_size % 2:
             raise ValueError(f"the consistency loss pairs views: batch_size {self.batch_size}")
 
@@ -104,6 +109,10 @@ class PretrainData:
     across scenes; needed only by the cross-view consistency loss."""
     scenes: np.ndarray | None = None
     """(M,) int: the scene of each image; needed only by the consistency loss."""
+    photos: np.ndarray | None = None
+    """(P, H, W, 3) uint8 real photo views (``trainee.photos.photo_views``), or None."""
+    photo_boxes: list[np.ndarray] | None = None
+    """Per photo view its (k, 4) object boxes, every object a positive."""
 
 
 def _centre_targets(
@@ -161,11 +170,33 @@ def consistency_loss(
     return -per_anchor[has].mean()
 
 
-def pretrain(data: PretrainData, config: PretrainConfig) -> tuple[Backbone, Head, dict]:
-    """Train the backbone and head on ``data``; returns them and a summary of the run."""
+def augmented_copy(
+    image: np.ndarray, boxes: np.ndarray, rng: np.random.Generator, config: PretrainConfig
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """A randomly warped and jittered copy of ``image``, the boxes that survive it and their
+    indices among ``boxes``."""
+    size = image.shape[:2]
+    matrix = random_affine(rng, config.augment, size)
+    out = colour_jitter(apply_affine(image, matrix), rng, config.augment)
+    moved = [transform_box(b, matrix, size, config.augment.min_box_fraction) for b in boxes]
+    keep = [j for j, b in enumerate(moved) if b is not None]
+    return out, np.array([moved[j] for j in keep]).reshape(-1, 4), keep
+
+
+def pretrain(
+    data: PretrainData, config: PretrainConfig, backbone: Backbone | None = None
+) -> tuple[Backbone, Head, dict]:
+    """Train the backbone's neck and the head on ``data``; returns them and a summary.
+
+    ``backbone`` brings the real-image trunk (``trainee.weights.load_trunk``); it stays frozen,
+    so the trunk keeps what it learnt from real photos (None: a random trunk, for tests).
+    """
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    backbone, head = Backbone(), Head()
+    backbone, head = backbone or Backbone(), Head()
+    backbone.trunk.requires_grad_(False)
+    n_photos = len(data.photos) if data.photos is not None else 0
+    per_batch = config.photos_per_batch if n_photos else 0
     kind_head = nn.Linear(FEATURES, config.n_kinds)
     colour_head = nn.Linear(FEATURES, 3)
     projection = nn.Linear(FEATURES, config.embedding)
@@ -175,7 +206,8 @@ def pretrain(data: PretrainData, config: PretrainConfig) -> tuple[Backbone, Head
         raise ValueError("view_weight > 0 needs the data's instances and scenes")
     if views and len(np.unique(data.scenes)) < config.batch_size // 2:
         raise ValueError(f"the consistency loss needs {config.batch_size // 2} scenes per batch")
-    optimizer = torch.optim.Adam(modules.parameters(), lr=config.lr)
+    trained = [p for p in modules.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(trained, lr=config.lr)
     schedule = cosine_schedule(optimizer, config.steps)
     m, size = len(data.images), data.images.shape[1:3]
     grid = (size[0] // STRIDE, size[1] // STRIDE)
@@ -189,25 +221,27 @@ def pretrain(data: PretrainData, config: PretrainConfig) -> tuple[Backbone, Head
             idx = rng.integers(m, size=config.batch_size)
         images, boxes, kinds, colours, instances = [], [], [], [], []
         for i in idx:
-            matrix = random_affine(rng, config.augment, size)
-            images.append(colour_jitter(apply_affine(data.images[i], matrix), rng, config.augment))
-            moved = [
-                transform_box(b, matrix, size, config.augment.min_box_fraction)
-                for b in data.boxes[i]
-            ]
-            keep = [j for j, b in enumerate(moved) if b is not None]
-            boxes.append(np.array([moved[j] for j in keep]).reshape(-1, 4))
+            image, moved, keep = augmented_copy(data.images[i], data.boxes[i], rng, config)
+            images.append(image)
+            boxes.append(moved)
             kinds.append(data.kinds[i][keep])
             colours.append(data.colours[i][keep].reshape(-1, 3))
             if views:
                 assert data.instances is not None
                 instances.append(data.instances[i][keep])
+        renders = len(images)
+        for i in rng.integers(n_photos, size=per_batch):
+            assert data.photos is not None and data.photo_boxes is not None
+            image, moved, _ = augmented_copy(data.photos[i], data.photo_boxes[i], rng, config)
+            images.append(image)
+            boxes.append(moved)
         heat_t, reg_t, mask_t = make_targets(boxes, grid)
+        all_feats = channels_last(backbone(to_tensor(np.stack(images))))
+        heat, reg = head(all_feats)
+        det = focal_loss(heat, heat_t) + box_loss(reg, reg_t, mask_t)
+        feats, boxes = all_feats[:renders], boxes[:renders]  # the auxiliary losses: renders only
         kind_t, kind_m = _centre_targets(boxes, kinds, grid, 1)
         colour_t, _ = _centre_targets(boxes, colours, grid, 3)
-        feats = channels_last(backbone(to_tensor(np.stack(images))))
-        heat, reg = head(feats)
-        det = focal_loss(heat, heat_t) + box_loss(reg, reg_t, mask_t)
         at_centre = kind_m[..., 0] > 0
         kind_loss = nn.functional.cross_entropy(
             kind_head(feats[at_centre]), kind_t[..., 0][at_centre].long(), reduction="sum"
@@ -240,6 +274,8 @@ def pretrain(data: PretrainData, config: PretrainConfig) -> tuple[Backbone, Head
         "steps": config.steps,
         "batch_size": config.batch_size,
         "images": m,
+        "photos": n_photos,
+        "photos_per_batch": per_batch,
         "final_detection_loss": round(float(tail[0]), 4),
         "final_kind_loss": round(float(tail[1]), 4),
         "final_colour_loss": round(float(tail[2]), 4),

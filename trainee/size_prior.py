@@ -28,7 +28,8 @@ import torch.nn.functional as F  # noqa: N812 (torch's convention)
 from torch import nn
 from tqdm import tqdm
 
-from trainee.centernet import FEATURES, STRIDE, Backbone, channels_last, make_targets, to_tensor
+from trainee.backbone import FEATURES, STRIDE, Backbone
+from trainee.centernet import channels_last, make_targets, to_tensor
 from trainee.pretrain import cosine_schedule
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,7 @@ class SizePriorConfig:
 
     hidden: int = 128
     """Units in each of the two hidden layers."""
-    steps: int = 20_000
+    steps: int = 6000
     """Adam steps over the gathered object centres."""
     batch_size: int = 512
     """Object centres per step."""

@@ -13,10 +13,14 @@ from typing import Any
 import torch
 from torch import nn
 
+from trainee.backbone import Backbone
 from trainee.size_prior import SizePrior
 
 BUILTIN = Path(__file__).parent / "weights" / "centernet.pt"
-FORMAT = "curiosity-centernet-1"
+TRUNK = Path(__file__).parent / "weights" / "shufflenet_v2_x0_5_coco_rgb01.pth"
+"""The real-image trunk ``curiosity pretrain`` starts from (FastestDet's, BSD-3-Clause)."""
+FORMAT = "curiosity-centernet-2"
+"""2: the real-image ShuffleNet backbone (``trainee/backbone.py``); 1: the render-only one."""
 
 
 class WeightsError(ValueError):
@@ -51,9 +55,38 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         doc = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for corrupt files
         raise WeightsError(f"{path}: not a readable torch checkpoint ({exc})") from exc
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+    if not isinstance(doc, dict) or not str(doc.get("format", "")).startswith(
+        "curiosity-centernet"
+    ):
         raise WeightsError(f"{path}: not a Curiosity CenterNet checkpoint (format {FORMAT!r})")
+    if doc["format"] != FORMAT:
+        raise WeightsError(
+            f"{path}: a {doc['format']!r} weights file, from an older Curiosity; this one reads "
+            f"{FORMAT!r} (use the built-in weights, or rebuild it with `curiosity pretrain`)"
+        )
     return doc
+
+
+def load_trunk(backbone: Backbone, path: Path) -> None:
+    """Load a real-image ``shufflenet_v2_x0_5`` state dict (``shared/weights`` layout: conv1,
+    stage2-4, no conv5 or fc) into the backbone's trunk; WeightsError names the file if it
+    cannot."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"{path}: backbone weights file not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt files
+        raise WeightsError(f"{path}: not a readable torch state dict ({exc})") from exc
+    if not isinstance(state, dict):
+        raise WeightsError(f"{path}: not a state dict (got {type(state).__name__})")
+    try:
+        backbone.trunk.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise WeightsError(
+            f"{path}: not shufflenet_v2_x0_5 weights in torchvision's layout ({first})"
+        ) from exc
 
 
 def load_centernet(backbone: nn.Module, head: nn.Module, path: Path | None = None) -> dict:
