@@ -76,7 +76,14 @@ class Backbone(nn.Module):
         s2 = t.stage2(t.maxpool(t.conv1(x)))
         s3 = t.stage3(s2)
         s4 = t.stage4(s3)
+        # The neck's first layer is a 1x1 convolution of [s2, up(s3), up(s4)]. Both it and
+        # bilinear upsampling are linear, so each stage is projected to 64 channels first and
+        # only the projections are upsampled: the same output, at a quarter of the upsampling.
+        mix, norm, relu = self.neck[0]
+        w = mix.weight
+        a, b = TRUNK_CHANNELS[0], TRUNK_CHANNELS[0] + TRUNK_CHANNELS[1]
         size = s2.shape[-2:]
-        up3 = F.interpolate(s3, size=size, mode="bilinear", align_corners=False)
-        up4 = F.interpolate(s4, size=size, mode="bilinear", align_corners=False)
-        return self.neck(torch.cat([s2, up3, up4], dim=1))
+        y = F.conv2d(s2, w[:, :a])
+        for stage, part in ((s3, w[:, a:b]), (s4, w[:, b:])):
+            y = y + F.interpolate(F.conv2d(stage, part), size=size, mode="bilinear")
+        return self.neck[1](relu(norm(y)))
