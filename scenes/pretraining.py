@@ -119,7 +119,8 @@ def build_photo_views(config: PretrainDataConfig) -> tuple[np.ndarray | None, li
 
 def build_data(config: PretrainDataConfig) -> PretrainData:
     """Render the pretraining scenes, every visible object of every view a labelled box, and
-    add the photo views."""
+    add the photo views (read first: a bad folder is named before minutes of rendering)."""
+    photos, photo_boxes = build_photo_views(config)
     images, boxes, kinds, colours, instances, scenes = [], [], [], [], [], []
     for i in tqdm(range(config.scenes), desc="render", unit="scene", mininterval=2.0):
         orbit = _render(config, i)
@@ -134,7 +135,6 @@ def build_data(config: PretrainDataConfig) -> PretrainData:
             colours.append(rgb[ok])
             instances.append(i * MAX_OBJECTS + np.flatnonzero(ok))
             scenes.append(i)
-    photos, photo_boxes = build_photo_views(config)
     return PretrainData(
         np.stack(images), boxes, kinds, colours, instances, np.array(scenes), photos, photo_boxes
     )
@@ -149,13 +149,14 @@ def base_backbone(config: PretrainDataConfig) -> Backbone:
 
 def run_pretraining(config: PretrainDataConfig, out: Path = BUILTIN) -> Path:
     """Render, pretrain and save the base weights to ``out``."""
+    backbone = base_backbone(config)  # first: a bad trunk file is named before rendering
     data = build_data(config)
     log.info(
         "pretraining on %d views, %d labelled objects",
         len(data.images),
         sum(len(b) for b in data.boxes),
     )
-    backbone, head, summary = pretrain(data, config.pretrain, base_backbone(config))
+    backbone, head, summary = pretrain(data, config.pretrain, backbone)
     prior = None
     if config.prior_scenes:
         prior, summary["size_prior"] = run_size_prior(config, backbone, data)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -37,7 +38,9 @@ from trainee import track_checks
 from trainee.boxes import iou
 from trainee.tracker import Tracker, TrackerConfig
 
-RING = Path("/work/shared/data/rings/dino_ring")
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("CURIOSITY_SHARED", REPO.parent / "shared"))
+RING = SHARED / "data" / "rings" / "dino_ring"
 FIRST_SEED = 7000  # clear of the evaluation seeds (0-99, 500-529)
 
 
@@ -48,8 +51,11 @@ class Scene:
     boxes: np.ndarray
 
 
-def load_scenes(seeds: int, pad_ring: Path | None, first_seed: int = FIRST_SEED) -> list[Scene]:
-    """Rendered orbits of three kinds and the real ring (and its padded copy)."""
+def load_scenes(
+    seeds: int, pad_ring: Path | None, first_seed: int = FIRST_SEED, surveys: tuple = ()
+) -> list[Scene]:
+    """Rendered orbits of three kinds, the real ring (and its padded copy) and SITL surveys
+    answered with the simulator's truth (``docs/experiments/scripts/answer_with_truth.py``)."""
     from orbit.coco import read_space
     from orbit.geometry import OrbitConfig
     from orbit.space import square_resized
@@ -68,6 +74,7 @@ def load_scenes(seeds: int, pad_ring: Path | None, first_seed: int = FIRST_SEED)
             space = render_orbit(config, seed).space
             scenes.append(Scene(group, space.views, space.boxes))
     rings = [("ring", RING)] + ([("ring x3 padded", pad_ring)] if pad_ring else [])
+    rings += [("sitl survey", Path(d)) for d in surveys]
     for group, path in rings:
         space = square_resized(read_space(path), 128)
         scenes.append(Scene(group, space.views, space.boxes))
@@ -343,6 +350,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=60, help="updates per track at most")
     parser.add_argument("--kinds", nargs="+", default=["kcf", "csrt", "nano"])
     parser.add_argument("--pad-ring", type=Path, help="the ring padded by pad_scene.py 3.0")
+    parser.add_argument("--surveys", nargs="*", default=[], help="answered SITL survey dirs")
     parser.add_argument("--cache", type=Path, help="JSON of recorded tracks (read or written)")
     parser.add_argument("--check", action="append", default=[], metavar="NAME:K=V,...")
     parser.add_argument("--verify", action="store_true", help="re-run the default for real")
@@ -351,7 +359,7 @@ def main() -> None:
     args = parser.parse_args()
     cv2.setNumThreads(1)
 
-    scenes = load_scenes(args.seeds, args.pad_ring, args.first_seed)
+    scenes = load_scenes(args.seeds, args.pad_ring, args.first_seed, tuple(args.surveys))
     results: dict[str, list[dict]] = {}
     if args.cache and args.cache.exists():
         results = json.loads(args.cache.read_text())
@@ -367,7 +375,7 @@ def main() -> None:
     for spec in args.check:
         name, _, text = spec.partition(":")
         checks[name] = parse_check(text)
-    groups = ["render", "render far", "render clutter", "ring", "ring x3 padded"]
+    groups = ["render", "render far", "render clutter", "ring", "ring x3 padded", "sitl survey"]
     groups = [g for g in groups if any(s.group == g for s in scenes)]
     print("\n".join(table(results, [*groups, "+".join(groups)], checks)))
     for app in ("hist", "hsv", "patch"):

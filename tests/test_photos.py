@@ -159,3 +159,20 @@ def test_bench_photos_without_data_is_one_line(tmp_path) -> None:
     )
     assert done.returncode == 2 and "absent" in done.stderr and "Traceback" not in done.stderr
     assert BUILTIN.is_file()
+
+
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [(["--coco", "absent"], "absent"), (["--trunk", "missing.pth"], "missing.pth")],
+)
+def test_pretrain_names_a_bad_folder_or_trunk_before_any_work(tmp_path, flags, named) -> None:
+    done = subprocess.run(
+        curiosity_command("pretrain", *flags, "--out", str(tmp_path / "w.pt")),
+        capture_output=True,
+        text=True,
+        env=child_env(),
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert done.returncode == 2 and named in done.stderr and "Traceback" not in done.stderr
+    assert not (tmp_path / "w.pt").exists()
