@@ -87,10 +87,10 @@ class CenterNetConfig:
     box-size branch and detection uses it (0: from the first label; None: never, the base
     sizes scaled by ``size_from_label`` draw every box). Sizes learnt from one labelled view
     fit that view and come out wrong where the subject turns, and tracked boxes are less
-    exact than the operator's: with the real-image base model, one box, 20 stays and a
-    30-view tracked sweep, the learnt branch (switched on at 30 views) ended at AP 0.79-0.86
-    on the real ring where the calibrated base sizes kept 0.99-1.00, and at 0.42-0.61 on
-    rendered orbits where they kept 0.85-0.87 (docs/experiments/2026-12-18-real-trainee.md)."""
+    exact than the operator's. With the real-image base model, learnt sizes switched in after
+    a 30-view tracked sweep ended the real ring at AP 0.79-0.86 on two of three starts where
+    the scaled base sizes kept 0.99-1.00, and with exact labels all round they fit the subject
+    no better (mean IoU 0.79 against 0.80; docs/experiments/2026-12-18-real-trainee.md)."""
     size_from_label: bool = True
     """While the box branch is held (``box_views``), scale the base sizes to the subject: add
     the mean, over the replay's boxed events, of each label's log width and height minus the
