@@ -134,11 +134,6 @@ class Mission:
         where = self.geo.where(view, pose.lat_deg, pose.lon_deg, pose.alt_amsl_m, pose.heading_deg)
         return {"step": step, **where}
 
-    @staticmethod
-    def _view(frame: Frame) -> np.ndarray:
-        """The trainee's square view of a native frame (what it detects, trains and tracks on)."""
-        return SquareCrop.of(frame.image, TRAINEE_SIZE).view(frame.image)
-
     def _arrived(self, step: int, view: int, pose: Pose) -> None:
         """Record where the vehicle reached ``view``."""
         self.visited.append(self._where(step, view, pose))
@@ -211,7 +206,7 @@ class Mission:
         assert self.mover is not None
         async with asyncio.TaskGroup() as tg:
             if plan.box is not None:
-                tg.create_task(self._train(self._view(frame), plan.box))
+                tg.create_task(self._train(trainee_view(frame.image)[0], plan.box))
             with self.timings.phase("moving"):
                 pose = await self.mover.move_to(plan.next_view)
         self._arrived(step, plan.next_view, pose)
@@ -253,7 +248,7 @@ class Mission:
         with t.phase("frame_grab"):
             nxt = await self._frame_on_station(link, cam, step + 1, plan.next_view)
         with t.phase("tracker"):
-            self.rules.finish(plan, self._view(nxt))
+            self.rules.finish(plan, trainee_view(nxt.image)[0])
         with t.phase("logging"):
             self._log_step(link, step, frame, dets, action)
         self.completed_steps = step + 1
