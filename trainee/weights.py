@@ -97,7 +97,11 @@ def load_centernet(backbone: nn.Module, head: nn.Module, path: Path | None = Non
         try:
             module.load_state_dict(doc[name])
         except (KeyError, RuntimeError) as exc:
-            raise WeightsError(f"{path}: {name} weights do not fit the network ({exc})") from exc
+            why = " ".join(str(exc).split())[:200]  # one line: torch's message spans many
+            raise WeightsError(
+                f"{path}: {name} weights do not fit the network ({why}); use the built-in "
+                "weights, or rebuild this file with `curiosity pretrain`"
+            ) from exc
     return dict(doc.get("meta", {}))
 
 
