@@ -82,6 +82,11 @@ class CenterNetConfig:
     """Gradient steps per training round."""
     lr: float = 2e-3
     """Adam learning rate of online training."""
+    backbone_lr_scale: float = 0.1
+    """In "full" mode, the backbone's learning rate as a fraction of ``lr``. The real-image
+    trunk trained at the head's rate forgot its features within 20 rounds (AP on a rendered
+    orbit 0.16 to 0.10, against 1.00 at a tenth of the rate and 0.77 with the backbone
+    frozen)."""
     box_views: int | None = None
     """Views with a box that the replay must hold before online rounds train the head's
     box-size branch and detection uses it (0: from the first label; None: never, the base
@@ -131,6 +136,8 @@ class CenterNetConfig:
             raise ValueError("copies, steps_per_round and top_k must be >= 1")
         if not self.lr > 0.0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.backbone_lr_scale < 0.0:
+            raise ValueError(f"backbone_lr_scale must be >= 0, got {self.backbone_lr_scale}")
         if self.box_views is not None and self.box_views < 0:
             raise ValueError(f"box_views must be >= 0 or None, got {self.box_views}")
         if self.size_tolerance < 0.0:
@@ -266,10 +273,6 @@ class CenterNetDetector:
     def cached(self) -> bool:
         return self.config.mode == "cached"
 
-    def parameters(self) -> list[torch.nn.Parameter]:
-        params = list(self.head.parameters())
-        return params if self.cached else [*self.backbone.parameters(), *params]
-
     def reset(self, seed: int | None = None) -> None:
         self.backbone.load_state_dict(self._base[0])
         self.head.load_state_dict(self._base[1])
@@ -278,7 +281,11 @@ class CenterNetDetector:
             p.requires_grad_(not self.cached)
         # fused: one kernel updates every tensor; on these tiny heads Adam's per-tensor Python
         # overhead was otherwise a sixth of a training round.
-        self._optimizer = torch.optim.Adam(self.parameters(), lr=self.config.lr, fused=True)
+        groups = [{"params": list(self.head.parameters())}]
+        if not self.cached:
+            lr = self.config.lr * self.config.backbone_lr_scale
+            groups.append({"params": list(self.backbone.parameters()), "lr": lr})
+        self._optimizer = torch.optim.Adam(groups, lr=self.config.lr, fused=True)
         self._replay = _Replay(self.config.replay_size, self.config.replay_keep == "per_view")
         self._seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
         self._rng = np.random.default_rng(self._seed)
