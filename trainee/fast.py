@@ -108,8 +108,9 @@ class CenterNetConfig:
     right about on average: the spread measured on rendered orbits (0.1-0.2, up to 0.5 where a
     subject turns). ``size_from_label`` ignores that much of the labels' mean residual, less
     as labels accumulate; a bias of 0.34 (a 24 px subject on a real ring) still moves every
-    box. Without it, one label's own noise went into every view: one-box AP on renders fell
-    by up to 0.4."""
+    box. Without it, one label's own noise went into every view: after one box and 20 rounds,
+    AP fell from 0.73 to 0.62 on rendered orbits and from 0.98 to 0.86 on the real ring (0.3:
+    renders 0.76, the ring at drone scale 0.73 against 0.80; docs/trainee.md)."""
     size_prior: bool = True
     """While sizes are held (``box_views``), draw the boxes with the base weights' size prior
     (``trainee/size_prior.py``: the sizes read from each cell's 3x3 neighbourhood) instead of
