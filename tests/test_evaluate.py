@@ -118,7 +118,8 @@ def tiny() -> dict[str, Any]:
 def test_tiny_run_is_sane(tiny: dict[str, Any]) -> None:
     s = tiny["strategies"]
     assert list(s) == ["orbit", "jump7", "random"]
-    assert s["orbit"]["sum_u"] >= max(s["jump7"]["sum_u"], s["random"]["sum_u"])
+    # orbit asks first, then again only when the track fails (how often depends on the tracker)
+    assert all(e["u"][0] == 1 and 1 <= sum(e["u"]) < T for e in s["orbit"]["episodes"])
     # jump7 asks at t = 1, 9, 17, 25: ceil(30 / 8) = 4 per episode, about T / 8
     assert [sum(e["u"]) for e in s["jump7"]["episodes"]] == [math.ceil(T / 8)] * 2
     assert s["jump7"]["sum_u"] == pytest.approx(T / 8, abs=1)
