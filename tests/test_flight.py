@@ -294,9 +294,9 @@ def test_telemetry_stops_mid_mission_detected_and_ends_safely(
     assert len(list((out / "annotations" / "images").iterdir())) == len(answers)
 
 
-def fly_runner(out: Path, clock_rate: float = 8.0) -> Runner:
-    """``curiosity fly --sitl`` of 30 orbit steps in a child process."""
-    flags = ["--clock-rate", str(clock_rate), "--steps", "30", "--policy", "orbit"]
+def fly_runner(out: Path, clock_rate: float = 8.0, policy: str = "orbit") -> Runner:
+    """``curiosity fly --sitl`` of 30 steps (of the orbit policy) in a child process."""
+    flags = ["--clock-rate", str(clock_rate), "--steps", "30", "--policy", policy]
     return Runner("fly", "--sitl", *flags, "--out", str(out))
 
 
@@ -590,7 +590,9 @@ def test_an_interrupted_flight_resumes_where_it_stopped(tmp_path: Path) -> None:
     mission.json), the trainee and the clock from resume.pt, the answers kept and appended to,
     the rest of the steps flown, both recordings readable."""
     out = tmp_path / "resumed"
-    runner = fly_runner(out)  # 30 orbit steps at 8x
+    # jump 3 asks every fourth step, so the resumed part asks too (orbit asks only when its
+    # track fails, which a checked NanoTrack track may not do for the rest of the flight)
+    runner = fly_runner(out, policy="jump3")  # 30 steps at 8x
     try:
         runner.wait_for("orbit begins")
         deadline = time.monotonic() + 60.0
