@@ -31,6 +31,7 @@ from curiosity_cli import build_parser, main
 from flight.broker import MosquittoBroker
 from flight.cli import fly_sitl, sitl_mission_config
 from flight.mission import ABANDONED, Mission
+from flight.resume import load_progress
 from flight.vehicle_link import LinkConfig, LinkError, LinkLost, VehicleLink
 from orbit.geometry import OrbitConfig
 from tests.support.aio import run
@@ -607,6 +608,10 @@ def test_an_interrupted_flight_resumes_where_it_stopped(tmp_path: Path) -> None:
     first = json.loads((out / "summary.json").read_text())
     answers = _answers(out)
     assert 1 <= first["steps"] < 30 and answers
+    # The APs of the completed steps; the summary may hold one more, of the step the signal
+    # cut short, which the resumed flight flies again.
+    saved_ap = load_progress(out)["ap"]
+    assert first["ap"][: len(saved_ap)] == saved_ap and len(first["ap"]) - len(saved_ap) <= 1
     assert main(["fly", "--resume", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["resumed_at"] == first["steps"] and summary["steps"] == 30
@@ -620,7 +625,7 @@ def test_an_interrupted_flight_resumes_where_it_stopped(tmp_path: Path) -> None:
     resumed = steps_per_entity(out / "flight-resumed-1.rrd")["/camera/image"]
     assert resumed == list(range(first["steps"], 30))
     # The trainee went on learning: AP after the resume does not restart from the base model.
-    assert summary["ap"][: len(first["ap"])] == first["ap"]
+    assert saved_ap and summary["ap"][: len(saved_ap)] == saved_ap
     with pytest.raises(SystemExit) as done:  # all 30 flown: nothing left to resume
         main(["fly", "--resume", str(out)])
     assert done.value.code == 2
