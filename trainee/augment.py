@@ -87,6 +87,14 @@ def random_affine(
     )
 
 
+def opencv_matrix(matrix: np.ndarray) -> np.ndarray:
+    """A 2x3 affine matrix in this module's continuous coordinates as ``cv2.warpAffine`` takes
+    it: OpenCV puts pixel centres at integer coordinates, ours are at half-integers."""
+    pixel = np.asarray(matrix, dtype=np.float64).copy()
+    pixel[:, 2] += pixel[:, :2] @ np.array([0.5, 0.5]) - 0.5
+    return pixel
+
+
 def apply_affine(image: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """Warp ``image`` by ``matrix`` (continuous coordinates), keeping its shape.
 
@@ -97,13 +105,10 @@ def apply_affine(image: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     height, width = image.shape[:2]
     if np.array_equal(matrix, IDENTITY):
         return image.copy()
-    # OpenCV puts pixel centres at integer coordinates; ours are at half-integers.
-    pixel = matrix.astype(np.float64).copy()
-    pixel[:, 2] += pixel[:, :2] @ np.array([0.5, 0.5]) - 0.5
     border = tuple(float(v) for v in image.reshape(-1, image.shape[-1]).mean(axis=0))
     return cv2.warpAffine(
         image,
-        pixel,
+        opencv_matrix(matrix),
         (width, height),
         flags=cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_CONSTANT,

@@ -20,6 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from trainee.augment import opencv_matrix
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
@@ -107,7 +109,9 @@ def square_view(
     scale = size / side
     matrix = np.array([[scale, 0.0, -x0 * scale], [0.0, scale, -y0 * scale]])
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    view = cv2.warpAffine(photo.image, matrix, (size, size), flags=interp, borderValue=(0, 0, 0))
+    view = cv2.warpAffine(
+        photo.image, opencv_matrix(matrix), (size, size), flags=interp, borderValue=(0, 0, 0)
+    )
     boxes = (photo.boxes - [x0, y0, x0, y0]) * scale
     clipped = np.clip(boxes, 0, size)
     area = np.prod(boxes[:, 2:] - boxes[:, :2], axis=1)
