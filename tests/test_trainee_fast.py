@@ -90,7 +90,26 @@ def test_negative_rounds_suppress_detections(detector, spaces) -> None:
     for v in range(30):
         detector.training_round(v, None)
     after = sum(d.scores.sum() for d in detector.detect(range(30)))
-    assert after < 0.5 * before
+    assert after < 0.7 * before  # the output layer alone: no box yet, so the hidden layer waits
+
+
+def test_hidden_layer_waits_for_probe_steps_with_a_box(spaces) -> None:
+    """LP-FT: rounds without a box, then the first ``probe_steps`` steps with one, leave the
+    hidden layer as it was; the step after them moves it."""
+    space = spaces[0]
+    det = CenterNetDetector(CenterNetConfig(probe_steps=6, steps_per_round=2))
+    det.reset(0)
+    det.prepare(space.views)
+    hidden = det.head.hidden.weight.detach().clone()
+    output = det.head.heatmap.weight.detach().clone()
+    det.training_round(1, None)
+    labelled = next(v for v in range(30) if not np.isnan(space.boxes[v, 0]))
+    for _ in range(3):
+        det.training_round(labelled, space.boxes[labelled])
+    assert torch.equal(det.head.hidden.weight, hidden)
+    assert not torch.equal(det.head.heatmap.weight, output)
+    det.training_round(labelled, space.boxes[labelled])
+    assert not torch.equal(det.head.hidden.weight, hidden)
 
 
 def test_same_seed_same_training(detector, spaces) -> None:
@@ -124,8 +143,9 @@ def test_per_view_replay_keeps_the_labels_through_many_rounds_elsewhere(spaces) 
             for _ in range(40):
                 det.training_round(3, None)
             final[keep].append(ap(det, space))
-    assert min(final["per_view"]) > 0.8, final
-    # real-image base model: 0.93 against 0.64 (the render-only one faded further)
+    assert min(final["per_view"]) > 0.7, final
+    # real-image base model, hidden layer held for 20 boxed steps: mean 0.88 against 0.18
+    # (0.93 against 0.64 with it free from the first box; the render-only one faded further)
     assert np.mean(final["per_view"]) > np.mean(final["recent"]) + 0.2, final
 
 

@@ -117,6 +117,16 @@ class CenterNetConfig:
     the head's own pretrained box branch. With few labels, most misses were detections on the
     subject drawn the wrong size, and the prior draws them closer to the truth. False: the
     head's branch (the trainee before the prior; also weights files that lack one)."""
+    probe_steps: int = 20
+    """Gradient steps with a box in the replay before the head's hidden layer learns; until
+    then only its output layers do: linear probing before fine-tuning (LP-FT, Kumar et al.,
+    ICLR 2022).
+    Fine-tuning the hidden layer from the first box, while the output layer still scored the
+    base model's many false positives, first distorted the features: on SITL surveys, 3 rounds
+    on one true box took AP over the 30 views from 0.37 to 0.23, and orbit and jump 10 fell up
+    to 0.15 below their running peak before recovering. Held for 20 steps (10 rounds), the
+    fall was under 0.02 and AP 30 rounds on was within 0.02 (docs/experiments/
+    2026-12-19-first-rounds.md). 0 trains the hidden layer from the first box."""
     replay_size: int = 30
     """Earlier views (``per_view``) or events (``recent``) remembered for replay."""
     replay_keep: str = "per_view"
@@ -143,6 +153,8 @@ class CenterNetConfig:
             raise ValueError(f"box_views must be >= 0 or None, got {self.box_views}")
         if self.size_tolerance < 0.0:
             raise ValueError(f"size_tolerance must be >= 0, got {self.size_tolerance}")
+        if self.probe_steps < 0:
+            raise ValueError(f"probe_steps must be >= 0, got {self.probe_steps}")
         if self.replay_size < 0 or self.replay_per_round < 0:
             raise ValueError("replay_size and replay_per_round must be >= 0")
         if self.replay_keep not in ("recent", "per_view"):
@@ -288,6 +300,7 @@ class CenterNetDetector:
             groups.append({"params": list(self.backbone.parameters()), "lr": lr})
         self._optimizer = torch.optim.Adam(groups, lr=self.config.lr, fused=True)
         self._replay = _Replay(self.config.replay_size, self.config.replay_keep == "per_view")
+        self._boxed_steps = 0  # gradient steps taken with a box in the replay (probe_steps)
         self._seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
         self._rng = np.random.default_rng(self._seed)
 
@@ -298,6 +311,7 @@ class CenterNetDetector:
             "optimizer": copy.deepcopy(self._optimizer.state_dict()),
             "replay": self._replay.copy(),
             "rng": copy.deepcopy(self._rng.bit_generator.state),
+            "boxed_steps": self._boxed_steps,
         }
         if not self.cached:
             state["backbone"] = copy.deepcopy(self.backbone.state_dict())
@@ -314,6 +328,7 @@ class CenterNetDetector:
         self._optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self._replay = state["replay"].copy()
         self._rng.bit_generator.state = state["rng"]
+        self._boxed_steps = int(state["boxed_steps"])
 
     def state(self) -> dict:
         """What training changed (:meth:`snapshot`) in plain tensors, lists and numbers, with
@@ -444,7 +459,13 @@ class CenterNetDetector:
 
     def _step(self, learn_sizes: bool) -> None:
         """One Adam step; without ``learn_sizes`` the box branch keeps its weights (until the
-        replay holds boxes on ``box_views`` views)."""
+        replay holds boxes on ``box_views`` views), and the hidden layer keeps its weights and
+        its Adam state (no gradient: the step skips it) until ``probe_steps`` steps have been
+        taken with a box in the replay."""
+        if self._boxed_steps < self.config.probe_steps:
+            self.head.hidden.weight.grad = self.head.hidden.bias.grad = None
+        if self._replay.boxed_views():
+            self._boxed_steps += 1
         if learn_sizes:
             self._optimizer.step()
             return
