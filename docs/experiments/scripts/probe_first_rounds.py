@@ -16,7 +16,12 @@ from orbit.space import square_resized
 from trainee.fast import CenterNetConfig, CenterNetDetector
 from trainee.metrics import average_precision
 
-VARIANTS = [{"probe_steps": 0}, {}, {"probe_steps": 0, "steps_per_round": 1}, {"probe_steps": 0, "lr": 5e-4}]
+VARIANTS = [
+    {"probe_steps": 0},
+    {},
+    {"probe_steps": 0, "steps_per_round": 1},
+    {"probe_steps": 0, "lr": 5e-4},
+]
 
 
 def main(scene: str) -> None:
