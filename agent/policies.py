@@ -17,6 +17,10 @@ Two stronger references the paper did not have:
 
 - ``uncertainty``: active learning's uncertainty (margin) sampling; move and train while
   tracked, and when the track is lost, ask only if the detector is unsure of the current view;
+- ``disagreeT``: in the spirit of Semantic Curiosity (Chaplot et al., ECCV 2020) and
+  Look-Around-and-Learn: move and train while tracked, and when the track is lost, ask where
+  the detector's best box disagrees with its best box on the view before (IoU below ``1 - T``:
+  the subject barely moves in 12 degrees, so a best box that jumps is a detector in doubt);
 - ``oracle``: privileged look-ahead that tries asking and moving on a copy of the trainee and
   takes the best reward over a short horizon: a reference ceiling, not a deployable strategy;
 - ``askAstayKgapG``: a hand-written rule (ask at most A times, train K rounds on each answer,
@@ -35,6 +39,7 @@ import numpy as np
 
 from agent.observation import Observation
 from agent.steps import LEFT, REQUEST, RIGHT, STAY
+from trainee.boxes import iou
 
 
 @runtime_checkable
@@ -218,7 +223,59 @@ class UncertaintyPolicy:
         return RIGHT
 
 
-BASELINES = ("random", "orbit", "jump7", "jump10", "hist0.2", "hist0.7", "uncertainty", "oracle")
+class DisagreementPolicy:
+    """Move and train while tracked; once the track is lost, ask where the detector's best box
+    disagrees with its best box on the previous view by more than ``threshold`` (1 - IoU; 1
+    where either view has no detection), at most once per view, else move on."""
+
+    def __init__(self, threshold: float) -> None:
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"disagreement threshold must be in [0, 1], got {threshold}")
+        self.threshold = threshold
+        self.name = f"disagree{threshold:g}"
+
+    def reset(self, seed: int | None = None) -> None:
+        self._previous: np.ndarray | None = None
+        self._asked_here = False
+
+    def act(self, observation: Observation) -> int:
+        best = best_detection(observation)
+        previous, self._previous = self._previous, best
+        if tracked(observation):
+            self._asked_here = False
+            return RIGHT
+        if self._asked_here:
+            self._asked_here = False
+            return RIGHT
+        if previous is None or best is None or 1.0 - iou(previous, best) > self.threshold:
+            self._asked_here = True
+            return REQUEST
+        return RIGHT
+
+
+def best_detection(observation: Observation) -> np.ndarray | None:
+    """The most confident detection drawn in the state (channel 4), as (x0, y0, x1, y1) agent
+    pixels, or None. Boxes are drawn lowest confidence first, so the best one shows whole: its
+    value's pixels span it."""
+    channel = observation["image"][..., 4]
+    top = channel.max()
+    if top == 0:
+        return None
+    ys, xs = np.nonzero(channel == top)
+    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)
+
+
+BASELINES = (
+    "random",
+    "orbit",
+    "jump7",
+    "jump10",
+    "hist0.2",
+    "hist0.7",
+    "uncertainty",
+    "disagree0.5",
+    "oracle",
+)
 
 
 DEFAULT_AGENT = Path(__file__).parent / "weights" / "agent.pt"
@@ -235,8 +292,8 @@ def _agent_network(path: str) -> Any:
 
 def make_policy(name: str, checkpoint: str | None = None) -> Policy:
     """A policy by strategy name: random, orbit, jumpN, histT, askAstayKgapG, uncertainty,
-    or agent (the learned agent, from ``checkpoint`` or the shipped weights). The oracle looks
-    ahead in the environment, which builds it (:func:`agent.evaluate.build_policy`)."""
+    disagreeT, or agent (the learned agent, from ``checkpoint`` or the shipped weights). The
+    oracle looks ahead in the environment, which builds it (:func:`agent.evaluate.build_policy`)."""
     if name == "agent":
         from agent.agent_policy import AgentPolicy
 
@@ -259,9 +316,11 @@ def make_policy(name: str, checkpoint: str | None = None) -> Policy:
         return AskStayPolicy(*(int(v) for v in m.groups()))
     if m := re.fullmatch(r"hist(-?\d*\.?\d+)", name):
         return HistogramPolicy(float(m.group(1)))
+    if m := re.fullmatch(r"disagree(\d*\.?\d+)", name):
+        return DisagreementPolicy(float(m.group(1)))
     raise ValueError(
         f"unknown strategy {name!r}: use random, orbit, jumpN, histT, askAstayKgapG, "
-        "uncertainty, oracle or agent"
+        "uncertainty, disagreeT, oracle or agent"
     )
 
 
