@@ -150,7 +150,12 @@ def scene_loader(config: dict[str, Any]) -> Callable[[dict[str, Any]], Explorati
     from scenes.scene import render_space
     from scenes.world import SceneConfig
 
-    scene = SceneConfig(n_obs=tuple(config["n_obs"]), decoys=int(config["decoys"]))
+    scene = SceneConfig(
+        n_obs=tuple(config["n_obs"]),
+        decoys=int(config["decoys"]),
+        style=config.get("style", "flat"),
+        texture_dir=config.get("texture_dir"),
+    )
     cache: dict[Any, ExplorationSpace] = {}
 
     def space_of(episode: dict[str, Any]) -> ExplorationSpace:

@@ -75,6 +75,10 @@ class EvalConfig:
     """Inclusive range of obstacles in simulated scenes (paper: 10-15)."""
     decoys: int = 0
     """Decoys (subject look-alikes) in simulated scenes."""
+    style: str = "flat"
+    """How simulated scenes are photographed, as ``SceneConfig.style`` ("flat" or "varied")."""
+    texture_dir: str | None = None
+    """Photographs the varied style cuts textures from, as ``SceneConfig.texture_dir``."""
     detector: str = "fast"
     """Trainee detector, as in :class:`EnvConfig`."""
     checkpoint: str | None = None
@@ -112,7 +116,12 @@ class EvalConfig:
     def env_config(self) -> EnvConfig:
         """The environment every episode runs in (raises ValueError on a bad scene range)."""
         assert self.max_steps is not None
-        scene = SceneConfig(n_obs=tuple(self.n_obs), decoys=self.decoys)
+        scene = SceneConfig(
+            n_obs=tuple(self.n_obs),
+            decoys=self.decoys,
+            style=self.style,
+            texture_dir=self.texture_dir,
+        )
         return EnvConfig(
             scene=scene, budget=self.budget, max_steps=self.max_steps, detector=self.detector
         )
@@ -201,6 +210,10 @@ class TrainConfig:
     meets only there; two runs with 0-2 validated no better on it (docs/agent.md)."""
     budget: int = 100
     """Time budget T of each episode; the step cap is 4 T, as in evaluation."""
+    style: str = "flat"
+    """How training (and its evaluation) scenes are photographed, as ``SceneConfig.style``."""
+    texture_dir: str | None = None
+    """Photographs the varied style cuts textures from, as ``SceneConfig.texture_dir``."""
     w_p: float = 0.8
     """Weight of the learning reward against the asking penalty (paper: 0.8)."""
     detector: str = "fast"
@@ -260,7 +273,7 @@ class TrainConfig:
         if self.decoys[0] > self.decoys[1]:
             raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
         for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run
-            SceneConfig(decoys=n)
+            SceneConfig(decoys=n, style=self.style, texture_dir=self.texture_dir)
         if any(not 0.0 < d < 1.0 for d in self.averages):
             raise ValueError(f"averages must be decays in (0, 1), got {self.averages}")
         if self.snapshot_every < 0:
@@ -283,5 +296,9 @@ class TrainConfig:
 
     def env_config(self) -> EnvConfig:
         return EnvConfig(
-            budget=self.budget, max_steps=4 * self.budget, w_p=self.w_p, detector=self.detector
+            scene=SceneConfig(style=self.style, texture_dir=self.texture_dir),
+            budget=self.budget,
+            max_steps=4 * self.budget,
+            w_p=self.w_p,
+            detector=self.detector,
         )

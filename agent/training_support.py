@@ -193,6 +193,8 @@ class Evaluator:
             seed=config.eval_seed,
             budget=config.budget,
             n_obs=config.eval_n_obs,
+            style=config.style,
+            texture_dir=config.texture_dir,
             detector=config.detector,
         )
         env_config = replace(self.eval_config.env_config(), w_p=config.w_p)

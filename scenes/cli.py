@@ -48,6 +48,18 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
         help="objects of the subject's kind in other colours",
     )
     p.add_argument("--size", type=non_negative_int, default=128, help="view side in pixels")
+    p.add_argument(
+        "--style",
+        choices=("flat", "varied"),
+        default="flat",
+        help="flat colours (the paper's) or varied textures, light, camera and noise",
+    )
+    p.add_argument(
+        "--texture-dir",
+        default=None,
+        metavar="DIR",
+        help="with --style varied: photographs to cut textures from",
+    )
     p.add_argument("--out", type=Path, required=True, help="output directory")
 
 
@@ -59,7 +71,12 @@ def run_scene(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     try:
         config = SceneConfig(
-            subject=args.subject, n_obs=args.n_obs, decoys=args.decoys, image_size=args.size
+            subject=args.subject,
+            n_obs=args.n_obs,
+            decoys=args.decoys,
+            image_size=args.size,
+            style=args.style,
+            texture_dir=args.texture_dir,
         )
     except ValueError as exc:
         parser.error(str(exc))

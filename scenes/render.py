@@ -15,6 +15,7 @@ import os
 
 import numpy as np
 
+from scenes.style import Look, develop, texture_file
 from scenes.world import Part, Scene, SceneObject
 
 
@@ -58,6 +59,7 @@ class Renderer:
             self._client = pb.connect(pb.DIRECT)
         self._uids: dict[int, int] = {}
         self.light_direction: tuple[float, float, float] = (0.3, 0.3, 1.0)
+        self.look: Look | None = None
 
     def close(self) -> None:
         if self._client >= 0:
@@ -113,6 +115,8 @@ class Renderer:
         cid = self._client
         pb.resetSimulation(physicsClientId=cid)
         self._uids = {}
+        look = scene.look
+        textured: list[tuple[int, int, object]] = []  # (uid, links, texture)
         if not subject_only:
             ground = pb.createVisualShape(
                 pb.GEOM_BOX,
@@ -120,16 +124,29 @@ class Renderer:
                 rgbaColor=[*scene.ground_colour, 1.0],
                 physicsClientId=cid,
             )
-            pb.createMultiBody(
+            uid = pb.createMultiBody(
                 baseMass=0.0,
                 baseVisualShapeIndex=ground,
                 basePosition=(0, 0, -0.05),
                 physicsClientId=cid,
             )
+            if look is not None:
+                textured.append((uid, 0, look.ground))
         objects = scene.objects[:1] if subject_only else scene.objects
         for index, obj in enumerate(objects):
-            self._uids[self._add(obj)] = index
+            uid = self._add(obj)
+            self._uids[uid] = index
+            if look is not None and look.objects[index] is not None:
+                textured.append((uid, len(obj.parts) - 1, look.objects[index]))
+        for uid, links, texture in textured:
+            tid = pb.loadTexture(texture_file(texture), physicsClientId=cid)  # type: ignore[arg-type]
+            for link in range(-1, links):
+                pb.changeVisualShape(
+                    uid, link, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1], physicsClientId=cid
+                )
         self.light_direction = scene.light_direction
+        # The subject-only renderer counts pixels for the visible fraction: no look needed.
+        self.look = None if subject_only else look
         return dict(self._uids)
 
     def render(
@@ -140,11 +157,13 @@ class Renderer:
         size: int,
         *,
         rgb: bool = True,
+        frame: int = 0,
     ) -> tuple[np.ndarray | None, np.ndarray]:
         """RGB (size, size, 3) uint8 (or None if not wanted) and the object-index mask.
 
         The mask holds, per pixel, the index of the object in ``scene.objects`` or -1 for the
-        ground and background.
+        ground and background. With a varied look the image is developed as its camera would
+        (``scenes.style.develop``; ``frame`` seeds the sensor noise).
         """
         cid = self._client
         view = pb.computeViewMatrix(
@@ -156,7 +175,15 @@ class Renderer:
         proj = pb.computeProjectionMatrixFOV(
             fov=fov_deg, aspect=1.0, nearVal=NEAR_M, farVal=FAR_M, physicsClientId=cid
         )
-        _, _, pixels, _, seg = pb.getCameraImage(
+        look = self.look
+        light = {"lightAmbientCoeff": 0.55, "lightDiffuseCoeff": 0.5}
+        if look is not None:
+            light = {
+                "lightAmbientCoeff": look.ambient,
+                "lightDiffuseCoeff": look.diffuse,
+                "lightColor": list(look.light_colour),
+            }
+        _, _, pixels, depth, seg = pb.getCameraImage(
             size,
             size,
             viewMatrix=view,
@@ -164,10 +191,9 @@ class Renderer:
             renderer=pb.ER_TINY_RENDERER,
             shadow=0,
             lightDirection=self.light_direction,
-            lightAmbientCoeff=0.55,
-            lightDiffuseCoeff=0.5,
             lightSpecularCoeff=0.05,
             physicsClientId=cid,
+            **light,
         )
         seg = np.asarray(seg, dtype=np.int32).reshape(size, size)
         lut = np.full(max(self._uids, default=0) + 2, -1, dtype=np.int32)
@@ -177,6 +203,11 @@ class Renderer:
         image = None
         if rgb:
             image = np.asarray(pixels, dtype=np.uint8).reshape(size, size, 4)[:, :, :3].copy()
+            if look is not None:
+                buffer = np.asarray(depth, dtype=np.float64).reshape(size, size)
+                # OpenGL depth buffer to metres along the view axis.
+                metres = FAR_M * NEAR_M / (FAR_M - (FAR_M - NEAR_M) * buffer)
+                image = develop(image, seg < 0, metres, look, frame)
         return image, mask
 
 
@@ -198,14 +229,16 @@ def shoot(
     fov_deg: float,
     size: int,
     n_objects: int,
+    frame: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """One view with its truth: (image, every object's visible box, subject's visible fraction).
 
     ``alone`` holds the subject only; the fraction is the subject's pixels in the full render
-    over its pixels alone. The second render is skipped when the subject is not seen at all,
+    over its pixels alone (``frame`` seeds a varied look's sensor noise). The second render is
+    skipped when the subject is not seen at all,
     the common case behind an obstacle.
     """
-    image, mask = full.render(eye, target, fov_deg, size)
+    image, mask = full.render(eye, target, fov_deg, size, frame=frame)
     assert image is not None
     boxes, counts = mask_boxes(mask, n_objects)
     fraction = 0.0

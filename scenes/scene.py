@@ -9,12 +9,14 @@ objectness detector needs them.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 from dataclasses import dataclass
 
 import numpy as np
 
+from orbit.geometry import OrbitConfig
 from orbit.space import ExplorationSpace
 from scenes.render import Renderer, shoot, subject_box
 from scenes.world import Scene, SceneConfig, generate_scene
@@ -38,10 +40,24 @@ def _renderers() -> tuple[Renderer, Renderer]:
     return Renderer(), Renderer()
 
 
+def scene_orbit(scene: Scene, config: SceneConfig) -> OrbitConfig:
+    """The orbit the views are taken from: the configured one, or with a varied look the
+    elevation, standoff and field of view it drew."""
+    if scene.look is None:
+        return config.orbit
+    look = scene.look
+    return dataclasses.replace(
+        config.orbit,
+        elevation_deg=look.elevation_deg,
+        distance_m=look.distance_m,
+        fov_deg=look.fov_deg,
+    )
+
+
 def camera_pose(scene: Scene, config: SceneConfig, view: int) -> tuple[np.ndarray, np.ndarray]:
     """Eye and target of view ``view``: the orbit is centred on the (perturbed) aim point."""
     centre = np.asarray(scene.centre, dtype=np.float64)
-    return config.orbit.camera_position(view, centre), centre
+    return scene_orbit(scene, config).camera_position(view, centre), centre
 
 
 def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
@@ -50,7 +66,8 @@ def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
     full, alone = _renderers()
     full.load(scene)
     alone.load(scene, subject_only=True)
-    n, size = config.orbit.n_views, config.image_size
+    orbit = scene_orbit(scene, config)
+    n, size = orbit.n_views, config.image_size
     views = np.empty((n, size, size, 3), dtype=np.uint8)
     object_boxes = np.empty((n, len(scene.objects), 4))
     fractions = np.empty(n)
@@ -58,7 +75,7 @@ def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
     for v in range(n):
         eye, target = camera_pose(scene, config, v)
         views[v], object_boxes[v], fractions[v] = shoot(
-            full, alone, eye, target, config.orbit.fov_deg, size, len(scene.objects)
+            full, alone, eye, target, orbit.fov_deg, size, len(scene.objects), frame=v
         )
         box = subject_box(object_boxes[v], fractions[v], config.hidden_threshold, config.min_box_px)
         if box is not None:
@@ -66,16 +83,16 @@ def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
     space = ExplorationSpace(
         views=views,
         boxes=subject_boxes,
-        azimuths_deg=config.orbit.azimuths_deg(),
+        azimuths_deg=orbit.azimuths_deg(),
         visible_fraction=np.clip(fractions, 0.0, 1.0),
         metadata={
             **scene.metadata(),
             "image_size": size,
             "orbit": {
                 "n_views": n,
-                "elevation_deg": config.orbit.elevation_deg,
-                "distance_m": config.orbit.distance_m,
-                "fov_deg": config.orbit.fov_deg,
+                "elevation_deg": orbit.elevation_deg,
+                "distance_m": orbit.distance_m,
+                "fov_deg": orbit.fov_deg,
             },
         },
     )

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orbit.geometry import OrbitConfig
+from scenes.style import STYLES, Look, draw_look, photo_files
 
 SUBJECTS = ("house", "plane", "cube", "capsule", "car", "sphere")
 OBSTACLES = ("building", "tower", "wall", "silo", "pole", "tree", "rock", "billboard")
@@ -74,6 +75,14 @@ class SceneConfig:
     """Visible fraction below which a view has no ground-truth box (subject hidden)."""
     min_box_px: float = 3.0
     """A visible subject smaller than this (either side, pixels) has no ground-truth box."""
+    style: str = "flat"
+    """How scenes are photographed (``scenes/style.py``): "flat" (the paper's flat colours,
+    white light, the orbit's own camera; every table before issue 24) or "varied" (textures,
+    light, sky, haze, camera elevation, standoff and field of view, blur, noise and JPEG drawn
+    per scene)."""
+    texture_dir: str | None = None
+    """With the varied style, a directory of photographs to cut textures from (for example
+    ``../shared/data/coco128``); None: procedural textures only."""
 
     def __post_init__(self) -> None:
         if self.subject is not None and self.subject not in SUBJECTS:
@@ -95,6 +104,12 @@ class SceneConfig:
             raise ValueError(f"image_size must be in [16, 1024], got {self.image_size}")
         if not 0.0 <= self.hidden_threshold < 1.0:
             raise ValueError(f"hidden_threshold must be in [0, 1), got {self.hidden_threshold}")
+        if self.style not in STYLES:
+            raise ValueError(f"style must be one of {STYLES}, got {self.style!r}")
+        if self.texture_dir is not None:
+            if self.style != "varied":
+                raise ValueError("texture_dir needs style 'varied'")
+            photo_files(self.texture_dir)  # names the directory if it holds no photographs
 
 
 @dataclass(frozen=True)
@@ -108,6 +123,8 @@ class Scene:
     centre: tuple[float, float, float]
     """The orbit centre the camera circles and aims at (ENU, m)."""
     light_direction: tuple[float, float, float]
+    look: Look | None = None
+    """The varied style's draws (``scenes/style.py``); None: the flat style."""
 
     @property
     def objects(self) -> tuple[SceneObject, ...]:
@@ -122,6 +139,7 @@ class Scene:
             "decoys": sum(o.role == "decoy" for o in self.others),
             "obstacles": [o.kind for o in self.others if o.role == "obstacle"],
             "orbit_centre_m": [round(c, 3) for c in self.centre],
+            **(self.look.metadata() if self.look is not None else {}),
         }
 
 
@@ -305,4 +323,8 @@ def generate_scene(config: SceneConfig, seed: int) -> Scene:
     elev, azim = rng.uniform(0.5, 1.2), rng.uniform(0, 2 * math.pi)
     light = (math.cos(elev) * math.cos(azim), math.cos(elev) * math.sin(azim), math.sin(elev))
     ground = tuple(float(c) for c in rng.uniform(0.15, 0.75, size=3))
-    return Scene(seed, subject, tuple(others), ground, centre, light)  # type: ignore[arg-type]
+    look = None
+    if config.style == "varied":
+        photos = photo_files(config.texture_dir) if config.texture_dir else ()
+        look = draw_look(seed, 1 + len(others), photos)
+    return Scene(seed, subject, tuple(others), ground, centre, light, look)  # type: ignore[arg-type]
