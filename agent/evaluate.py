@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from agent.config import EvalConfig
 from agent.env import OrbitEnv
+from agent.intervals import padded_curves
 from agent.oracle import OraclePolicy
 from agent.policies import Policy, make_policy
 from agent.report import format_table, write_results
@@ -185,22 +186,12 @@ def summarize(episodes: list[dict[str, Any]], budget: int) -> dict[str, Any]:
     if not episodes:
         raise ValueError("summarize needs at least one episode")
     t = budget
-    curves, asks, truncated = [], [], 0
-    for ep in episodes:
-        p, u = list(ep["P"]), list(ep["u"])
-        if len(p) != len(u) + 1 or len(u) > t:
-            raise ValueError(f"episode {ep.get('seed')}: {len(p)} P and {len(u)} u for T={t}")
-        if len(u) < t:
-            truncated += 1
-            p += [p[-1]] * (t - len(u))
-            u += [0] * (t - len(u))
-        curves.append(p)
-        asks.append(u)
-    p_arr, u_arr = np.asarray(curves, dtype=float), np.asarray(asks, dtype=float)
+    p_arr, u_arr = padded_curves(episodes, t)
+    truncated = sum(len(ep["u"]) < t for ep in episodes)
     mean_p = p_arr.mean(axis=0)
     mean_u_cum = np.cumsum(u_arr, axis=1).mean(axis=0)
     sums = u_arr.sum(axis=1)
-    per_episode = [(p_arr[k, t] - p_arr[k, 1]) / sums[k] for k in range(len(curves)) if sums[k] > 0]
+    per_episode = [(p_arr[k, t] - p_arr[k, 1]) / sums[k] for k in range(len(p_arr)) if sums[k] > 0]
     return {
         "P_T": float(mean_p[t]),
         "P_0": float(mean_p[0]),
@@ -208,7 +199,7 @@ def summarize(episodes: list[dict[str, Any]], budget: int) -> dict[str, Any]:
         "sum_u": float(sums.mean()),
         "itb": _ratio(mean_p[t] - mean_p[1], sums.mean()),
         "itb_per_episode_mean": float(np.mean(per_episode)) if per_episode else None,
-        "itb_skipped": len(curves) - len(per_episode),
+        "itb_skipped": len(p_arr) - len(per_episode),
         "truncated": truncated,
         "mean_P": mean_p.tolist(),
         "mean_u_cum": mean_u_cum.tolist(),

@@ -11,6 +11,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from agent.intervals import bootstrap, format_intervals
 from orbit.durable import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -90,13 +91,16 @@ def write_plots(results: dict[str, Any], out_dir: Path) -> list[Path]:
 
 
 def write_results(results: dict[str, Any], out_dir: Path) -> list[Path]:
-    """results.json, table.md and the plots under ``out_dir``; returns the paths written."""
+    """results.json, table.md, intervals.md (``agent.intervals``) and the plots under
+    ``out_dir``; returns the paths written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / "results.json"
     write_json_atomic(json_path, results, indent=1, allow_nan=False)
     table_path = out_dir / "table.md"
     table_path.write_text(format_table(results))
-    paths = [json_path, table_path, *write_plots(results, out_dir)]
+    intervals_path = out_dir / "intervals.md"
+    intervals_path.write_text(format_intervals(bootstrap(results)))
+    paths = [json_path, table_path, intervals_path, *write_plots(results, out_dir)]
     log.info("wrote %s", ", ".join(str(p) for p in paths))
     return paths

@@ -151,6 +151,8 @@ def test_writers_produce_schema_table_and_plots(tiny: dict[str, Any], tmp_path: 
     for name in PLOTS:
         data = (tmp_path / name).read_bytes()
         assert data.startswith(b"\x89PNG") and len(data) > 5000
+    intervals = (tmp_path / "intervals.md").read_text()
+    assert intervals.startswith("### All episodes") and "| jump7 | " in intervals
 
 
 @pytest.mark.slow
