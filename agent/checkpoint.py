@@ -69,10 +69,15 @@ def network_from_checkpoint(state: dict[str, Any], path: Path, key: str = "netwo
     """The Q-network stored under ``key``, in evaluation mode; CheckpointError if it does not
     fit the architecture."""
     weights = state[key].get("lstm.weight_ih_l0")
-    # The LSTM's input width tells the inputs: the conv features, the position, maybe the time
-    # and then the coverage.
+    # The LSTM's input width tells the inputs: the conv features, the position, maybe the time,
+    # then the coverage, then the trainee's two.
     extra = 0 if weights is None else weights.shape[-1] - CONV_FEATURES - 1
-    net = QNetwork(state["lstm_hidden"], time_input=extra >= 1, coverage_input=extra >= 2)
+    net = QNetwork(
+        state["lstm_hidden"],
+        time_input=extra >= 1,
+        coverage_input=extra >= 2,
+        trainee_input=extra >= 4,
+    )
     try:
         net.load_state_dict(state[key])
     except RuntimeError as exc:

@@ -108,6 +108,7 @@ TRAIN_FLAGS = (
     "stored_state",
     "time_input",
     "coverage_input",
+    "trainee_input",
     "batch",
     "seq_len",
     "replay_steps",

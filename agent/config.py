@@ -163,6 +163,10 @@ class TrainConfig:
     ``time_input``): how far the nearest view trained with a box is, which decides whether a
     second label pays. With ``init_from`` a network without it starts with a zero weight on it,
     so the run begins from that network's policy exactly."""
+    trainee_input: bool = False
+    """The network also reads the detector's best confidence at the view and the track's age
+    (``agent.dqn``; not in the paper; needs ``coverage_input``): whether a view is learnt, and
+    how soon the track ends. Widened from a network without them like ``coverage_input``."""
     replay_steps: int = 30_000
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000
@@ -270,6 +274,8 @@ class TrainConfig:
             raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
         if self.coverage_input and not self.time_input:
             raise ValueError("coverage_input needs time_input")
+        if self.trainee_input and not self.coverage_input:
+            raise ValueError("trainee_input needs coverage_input")
         if self.decoys[0] > self.decoys[1]:
             raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
         for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run

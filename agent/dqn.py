@@ -23,6 +23,13 @@ from sequences of 16.
 ring distance from the current view to the nearest view trained with a box, as a share of half
 the orbit, (B, T, 1) in [0, 1], concatenated after the time. A second label is worth most far
 from the first, and where the first went is history the image does not show.
+
+**Trainee input** (not in the paper; ``trainee_input=True``, which needs the coverage input):
+two scalars after the coverage, both in [0, 1]: the detector's best confidence at the current
+view, and the age of the current track as a share of the tracker's ``max_updates`` (1 where
+nothing is tracked). The image draws detections by confidence, but a policy that must judge
+when a view has been learnt, or when its track is about to end, reads these more directly;
+and the track's age is not in the image at all.
 """
 
 from __future__ import annotations
@@ -36,7 +43,7 @@ IMAGE_SHAPE = (84, 84, 5)
 CONV_FEATURES = 512
 """Channels of the last convolution, whose output is 1x1: the image's feature vector."""
 
-SCALAR_INPUTS = ("time", "coverage")
+SCALAR_INPUTS = ("time", "coverage", "confidence", "track_age")
 """The optional scalar inputs, by the keyword :meth:`QNetwork.forward` takes them and the key
 observations and replay batches carry them under, in the order the LSTM reads them."""
 LSTMState = tuple[torch.Tensor, torch.Tensor]
@@ -47,15 +54,22 @@ class QNetwork(nn.Module):
     """Conv features + position -> LSTM -> dueling Q values (see the module docstring)."""
 
     def __init__(
-        self, lstm_hidden: int = 256, time_input: bool = False, coverage_input: bool = False
+        self,
+        lstm_hidden: int = 256,
+        time_input: bool = False,
+        coverage_input: bool = False,
+        trainee_input: bool = False,
     ) -> None:
         super().__init__()
+        # The LSTM's input width is what tells a stored network's inputs (agent.checkpoint).
         if coverage_input and not time_input:
-            # The LSTM's input width is what tells a stored network's inputs (agent.checkpoint).
             raise ValueError("the coverage input comes after the time input: set both")
+        if trainee_input and not coverage_input:
+            raise ValueError("the trainee input comes after the coverage input: set both")
         self.lstm_hidden = lstm_hidden
         self.time_input = time_input
         self.coverage_input = coverage_input
+        self.trainee_input = trainee_input
         # 84 -> 20 -> 9 -> 7 -> 1: the 7x7 last kernel sees the whole 7x7 map (paper, Fig. 3).
         self.conv = nn.Sequential(
             nn.Conv2d(IMAGE_SHAPE[2], 32, kernel_size=8, stride=4),
@@ -73,7 +87,8 @@ class QNetwork(nn.Module):
 
     def input_width(self) -> int:
         """The LSTM's input: the conv features, the position and the scalars read."""
-        return CONV_FEATURES + 1 + int(self.time_input) + int(self.coverage_input)
+        scalars = int(self.time_input) + int(self.coverage_input) + 2 * int(self.trainee_input)
+        return CONV_FEATURES + 1 + scalars
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
         """(N, 84, 84, 5) uint8 -> (N, 512, 1, 1) float conv output."""
@@ -88,13 +103,16 @@ class QNetwork(nn.Module):
         state: LSTMState | None = None,
         time: torch.Tensor | None = None,
         coverage: torch.Tensor | None = None,
+        confidence: torch.Tensor | None = None,
+        track_age: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, LSTMState]:
         """Q values of every step and the LSTM state after the last one.
 
         ``image`` (B, T, 84, 84, 5) uint8, ``position`` (B, T, 1) float, ``state`` (h, c) each
         (1, B, lstm_hidden) or None for zeros (an episode's start), ``time`` (B, T, 1) the
         budget share spent (read only by a network with ``time_input``, which requires it),
-        ``coverage`` (B, T, 1) likewise for ``coverage_input``.
+        ``coverage`` (B, T, 1) likewise for ``coverage_input``, and ``confidence`` and
+        ``track_age`` for ``trainee_input``.
         Returns q (B, T, 4) and the new state, which a caller acting step by step passes back.
         """
         b, t = image.shape[:2]
@@ -103,6 +121,8 @@ class QNetwork(nn.Module):
         for name, value, read in (
             ("time", time, self.time_input),
             ("coverage", coverage, self.coverage_input),
+            ("confidence", confidence, self.trainee_input),
+            ("track_age", track_age, self.trainee_input),
         ):
             if read:
                 if value is None:

@@ -67,6 +67,8 @@ class OrbitEnv(gym.Env):
                 "position": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
                 "time": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
                 "coverage": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
+                "confidence": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
+                "track_age": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
             }
         )
         self._n = n
@@ -170,7 +172,14 @@ class OrbitEnv(gym.Env):
         current = self.detections[self.view].above(self.config.detection_threshold)
         image = draw_state(self.space.agent_views[self.view], self.tracked, current, self._scale)
         return observation(
-            image, self.config.orbit, self.view, self.time, self.config.budget, self.boxed
+            image,
+            self.config.orbit,
+            self.view,
+            self.time,
+            self.config.budget,
+            self.boxed,
+            current,
+            self.tracker.age,
         )
 
     def _info(self, step: StepInfo) -> dict[str, Any]:

@@ -2,10 +2,11 @@
 the policy sees the same inputs in simulation and in flight.
 
 The observation is the 84x84x5 state image (RGB, the tracked box, the detections), the position
-(azimuth / 360), the share of the budget spent (``time / T``) and the label coverage (ring
-distance to the nearest view trained with a box, as a share of half the orbit; 1 before any).
-The paper's network reads the first two; the time-aware and coverage-aware ones
-(:mod:`agent.dqn`) the others too.
+(azimuth / 360), the share of the budget spent (``time / T``), the label coverage (ring
+distance to the nearest view trained with a box, as a share of half the orbit; 1 before any),
+the detector's best confidence at the view (0 with no detection drawn) and the track's age
+(``Tracker.age``: 1 with no track). The paper's network reads the first two; the time-,
+coverage- and trainee-aware ones (:mod:`agent.dqn`) the others too.
 """
 
 from __future__ import annotations
@@ -65,14 +66,20 @@ def observation(
     time: int,
     budget: int,
     boxed: Iterable[int] = (),
+    detections: Detections | None = None,
+    track_age: float = 1.0,
 ) -> Observation:
     """The agent's observation: the state image, the position (azimuth / 360), the budget
-    share spent and the label coverage (:func:`coverage` of the views in ``boxed``). The
+    share spent, the label coverage (:func:`coverage` of the views in ``boxed``), the best
+    confidence among ``detections`` (those drawn in the state) and the track's age. The
     environment and the flight mission both build it here, so the policy sees the same inputs
     in simulation and in flight."""
+    scores = detections.scores if detections is not None else np.zeros(0)
     return {
         "image": state,
         "position": np.array([orbit.azimuth_deg(view) / 360.0], dtype=np.float32),
         "time": np.array([min(1.0, time / budget)], dtype=np.float32),
         "coverage": np.array([coverage(orbit, view, boxed)], dtype=np.float32),
+        "confidence": np.array([scores.max() if len(scores) else 0.0], dtype=np.float32),
+        "track_age": np.array([min(1.0, max(0.0, track_age))], dtype=np.float32),
     }

@@ -31,11 +31,14 @@ from orbit.durable import replacing
 
 IMAGE_SHAPE = (84, 84, 5)
 _ARRAYS = (
-    "image", "position", "time", "coverage", "action", "reward", "done", "transition", "episode",
-    "step", "demo",
+    "image", "position", "time", "coverage", "confidence", "track_age", "action", "reward",
+    "done", "transition", "episode", "step", "demo",
 )  # fmt: skip
-_OPTIONAL = ("demo", "time", "coverage")
-"""Arrays that replay files written before them lack (they load as zeros)."""
+_OPTIONAL = ("demo", "time", "coverage", "confidence", "track_age")
+"""Arrays that replay files written before them lack (they load with their defaults)."""
+_ABSENT = {"coverage": 1.0, "confidence": 0.0, "track_age": 1.0}
+"""The value of a scalar input where an observation lacks it: no label, no detection, no
+track. Steps past a run's end read it too."""
 _STATE = ("state_h", "state_c")
 """The stored LSTM state arrays, saved always and loaded where the file's meta gives them a
 size (files from before stored states have none)."""
@@ -65,6 +68,9 @@ class SequenceReplay:
         """The budget share spent at each observation (the network reads it with time_input)."""
         self.coverage = np.ones(capacity_steps, dtype=np.float32)
         """The label coverage of each observation (read with coverage_input; 1 where absent)."""
+        self.confidence = np.zeros(capacity_steps, dtype=np.float32)
+        self.track_age = np.ones(capacity_steps, dtype=np.float32)
+        """The detector's best confidence and the track's age (read with trainee_input)."""
         self.action = np.zeros(capacity_steps, dtype=np.int8)
         self.reward = np.zeros(capacity_steps, dtype=np.float32)
         self.done = np.zeros(capacity_steps, dtype=bool)
@@ -100,7 +106,8 @@ class SequenceReplay:
         self.image[i] = obs["image"]
         self.position[i] = float(np.asarray(obs["position"]).reshape(-1)[0])
         self.time[i] = float(np.asarray(obs["time"]).reshape(-1)[0])
-        self.coverage[i] = float(np.asarray(obs.get("coverage", 1.0)).reshape(-1)[0])
+        for key, absent in _ABSENT.items():
+            getattr(self, key)[i] = float(np.asarray(obs.get(key, absent)).reshape(-1)[0])
         self.episode[i] = episode_id
         self.step[i] = self.step[prev] + 1 if same else 0
         self.pos = (i + 1) % self.capacity
@@ -149,9 +156,9 @@ class SequenceReplay:
         a uniformly drawn transition, moved back to its episode's start where the episode began
         less than ``seq_len // 2`` steps before: such a run starts from the true zero LSTM state
         (``exact_start``) and is trained on every step, so early steps are trained as often as
-        later ones. Returns ``obs`` (B, L+1, 84, 84, 5) uint8, ``position``, ``time`` and
-        ``coverage`` (B, L+1, 1) float32, ``action`` (B, L) int64, ``reward``, ``done``,
-        ``valid`` and ``demo`` (B, L) float32,
+        later ones. Returns ``obs`` (B, L+1, 84, 84, 5) uint8, ``position``, ``time``,
+        ``coverage``, ``confidence`` and ``track_age`` (B, L+1, 1) float32, ``action`` (B, L)
+        int64, ``reward``, ``done``, ``valid`` and ``demo`` (B, L) float32,
         ``exact_start`` (B,) bool and ``start`` (B,) slot indices; where the buffer keeps LSTM
         states, also ``state_h`` and ``state_c`` (B, state_size) at each run's first step.
         """
@@ -184,14 +191,16 @@ class SequenceReplay:
         image[~same] = 0
         position = np.where(same, self.position[idx], 0.0).astype(np.float32)
         time = np.where(same, self.time[idx], 0.0).astype(np.float32)
-        coverage = np.where(same, self.coverage[idx], 1.0).astype(np.float32)
         states = {name: getattr(self, name)[start] for name in _STATE} if self.state_size else {}
         return {
             **states,
             "obs": image,
             "position": position[..., None],
             "time": time[..., None],
-            "coverage": coverage[..., None],
+            **{
+                key: np.where(same, getattr(self, key)[idx], absent).astype(np.float32)[..., None]
+                for key, absent in _ABSENT.items()
+            },
             "action": np.where(valid, self.action[idx[:, :-1]], 0).astype(np.int64),
             "reward": np.where(valid, self.reward[idx[:, :-1]], 0.0).astype(np.float32),
             "done": np.where(valid, self.done[idx[:, :-1]], False).astype(np.float32),
@@ -226,7 +235,7 @@ class SequenceReplay:
         for name in (*_ARRAYS, *(_STATE if state_size else ())):
             array = getattr(self, name)
             if name in _OPTIONAL and name not in state:
-                array[:] = 0
+                array[:] = _ABSENT.get(name, 0)
                 continue
             if state[name].shape != (size, *array.shape[1:]):
                 raise ValueError(f"replay array {name!r} has shape {state[name].shape}")

@@ -82,14 +82,16 @@ RESUMABLE_CHANGES = frozenset(
 
 
 def widened(start: QNetwork, net: QNetwork) -> dict[str, torch.Tensor]:
-    """``start``'s weights for ``net``, which may read the coverage input where ``start`` does
-    not: its LSTM weight on that input starts at zero, so ``net`` acts exactly as ``start``."""
+    """``start``'s weights for ``net``, which may read inputs ``start`` does not (the coverage,
+    the trainee's two): its LSTM weights on them start at zero, so ``net`` acts exactly as
+    ``start``."""
     weights = start.state_dict()
-    if start.coverage_input or not net.coverage_input:
+    missing = net.input_width() - start.input_width()
+    if missing <= 0:
         return weights
     key = "lstm.weight_ih_l0"
     w = weights[key]
-    weights[key] = torch.cat([w, torch.zeros(w.shape[0], 1, dtype=w.dtype)], dim=1)
+    weights[key] = torch.cat([w, torch.zeros(w.shape[0], missing, dtype=w.dtype)], dim=1)
     return weights
 
 
@@ -131,6 +133,7 @@ def train(
             config.lstm_hidden,
             time_input=config.time_input,
             coverage_input=config.coverage_input,
+            trainee_input=config.trainee_input,
         )
         target = copy.deepcopy(q_net)
         optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr)
@@ -165,6 +168,10 @@ def train(
                     )
             if start.coverage_input and not config.coverage_input:
                 raise CheckpointError(f"{init}: its network reads the coverage, this run's not")
+            if start.trainee_input and not config.trainee_input:
+                raise CheckpointError(
+                    f"{init}: its network reads the trainee input, this run's not"
+                )
             q_net.load_state_dict(widened(start, q_net))
             target.load_state_dict(q_net.state_dict())
             log.info("network initialised from %s", config.init_from)

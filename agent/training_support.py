@@ -31,6 +31,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "stored_state": False,
     "time_input": False,
     "coverage_input": False,
+    "trainee_input": False,
     "guides": (),
     "guide_fraction": 0.0,
     "decoys": (0, 0),

@@ -156,12 +156,13 @@ class Mission:
         self.ap_history.append(self.ap)
 
     def _state(self, image: np.ndarray, dets: Detections) -> Observation:
-        """The agent's observation, as the environment builds it; the mission's steps are its
-        time budget."""
+        """The agent's observation as the environment builds it (the mission's steps: T)."""
         view84 = cv2.resize(image, (AGENT_SIZE, AGENT_SIZE), interpolation=cv2.INTER_AREA)
-        state = draw_state(view84, self.rules.tracked, dets, AGENT_SIZE / image.shape[1])
-        rules, cfg = self.rules, self.config
-        return observation(state, cfg.orbit, rules.view, rules.time, cfg.steps, rules.boxed)
+        rules, cfg, age = self.rules, self.config, self.tracker.age
+        state = draw_state(view84, rules.tracked, dets, AGENT_SIZE / image.shape[1])
+        return observation(
+            state, cfg.orbit, rules.view, rules.time, cfg.steps, rules.boxed, dets, age
+        )
 
     # --- the flight ---
 

@@ -114,6 +114,8 @@ def obs_of(episode: int, step: int) -> dict[str, np.ndarray]:
         "position": np.array([step / 100], dtype=np.float32),
         "time": np.array([step / 200], dtype=np.float32),
         "coverage": np.array([1 - step / 300], dtype=np.float32),
+        "confidence": np.array([step / 400], dtype=np.float32),
+        "track_age": np.array([1 - step / 500], dtype=np.float32),
     }
 
 
@@ -306,6 +308,43 @@ def test_a_coverage_aware_network_reads_the_coverage_and_starts_from_a_network_w
                             torch.from_numpy(o["time"])[None, None],
                             torch.from_numpy(o["coverage"])[None, None])  # fmt: skip
     np.testing.assert_allclose(policy.q_values(o), direct[0, 0].numpy(), rtol=1e-6)
+
+
+def test_a_trainee_aware_network_reads_confidence_and_track_age(tmp_path: Path) -> None:
+    image, position = images(2, 3)
+    time, cover = torch.rand(2, 3, 1), torch.rand(2, 3, 1)
+    with pytest.raises(ValueError, match="after the coverage"):
+        QNetwork(lstm_hidden=32, time_input=True, trainee_input=True)
+    torch.manual_seed(3)
+    covered = QNetwork(lstm_hidden=32, time_input=True, coverage_input=True).eval()
+    aware = QNetwork(32, time_input=True, coverage_input=True, trainee_input=True).eval()
+    assert aware.input_width() == covered.input_width() + 2
+    low, high = torch.zeros(2, 3, 1), torch.ones(2, 3, 1)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="confidence="):
+            aware(image, position, None, time, cover)
+        unsure = aware(image, position, None, time, cover, low, low)[0]
+        assert not torch.allclose(unsure, aware(image, position, None, time, cover, high, low)[0])
+        aware.load_state_dict(widened(covered, aware))  # acts as the network it starts from
+        for c, a in ((low, high), (high, low)):
+            torch.testing.assert_close(aware(image, position, None, time, cover, c, a)[0],
+                                       covered(image, position, None, time, cover)[0])  # fmt: skip
+
+    replay = SequenceReplay(100, seq_len=4)
+    fill(replay, [5, 7])
+    batch = replay.sample(8, np.random.default_rng(1))
+    steps = batch["obs"][..., 0, 0, 1].astype(np.float32)
+    seen = steps > 0  # past a run's end: no detection, no track
+    np.testing.assert_allclose(batch["confidence"][..., 0], np.where(seen, steps / 400, 0))
+    np.testing.assert_allclose(batch["track_age"][..., 0], np.where(seen, 1 - steps / 500, 1))
+    torch.manual_seed(4)
+    fresh = QNetwork(32, time_input=True, coverage_input=True, trainee_input=True)
+    td_loss(fresh, fresh, to_tensors(batch), 0.99).backward()
+    assert fresh.lstm.weight_ih_l0.grad[:, -2:].abs().sum() > 0  # both columns learn
+
+    save_checkpoint({"format": "curiosity-dqn/1", "lstm_hidden": 32,
+                     "network": fresh.state_dict()}, tmp_path / "t.pt")  # fmt: skip
+    assert AgentPolicy.from_checkpoint(tmp_path / "t.pt").network.trainee_input
 
 
 # -- checkpoints and the policy ----------------------------------------------------------------

@@ -82,6 +82,22 @@ def test_coverage_is_the_ring_distance_to_the_nearest_boxed_view() -> None:
     assert coverage(orbit, 0, [15]) == 1.0
 
 
+def test_confidence_and_track_age_follow_the_detector_and_the_track(env: OrbitEnv) -> None:
+    start = find_start(env)
+    obs, _ = env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    drawn = env.detections[start].above(env.config.detection_threshold).scores
+    assert obs["confidence"][0] == pytest.approx(drawn.max() if len(drawn) else 0.0)
+    assert obs["track_age"][0] == 1.0  # nothing tracked
+    obs, *_ = env.step(REQUEST)
+    limit = env.tracker.config.max_updates
+    # The step ends with the tracker's first update, on the operator's own view.
+    assert obs["track_age"][0] == pytest.approx(1 / limit)
+    for k in range(2, 5):
+        obs, *_ = env.step(RIGHT)
+        expected = k / limit if env.tracked is not None else 1.0  # ends at 1 with the track
+        assert obs["track_age"][0] == pytest.approx(expected)
+
+
 def test_coverage_follows_the_views_trained_with_a_box(env: OrbitEnv) -> None:
     start = find_start(env)
     obs, _ = env.reset(seed=3, options={"scene_seed": 77, "start_view": start})

@@ -292,6 +292,14 @@ class Tracker:
         return np.clip(self._box, 0.0, [w, h, w, h])
 
     @property
+    def age(self) -> float:
+        """Updates since the operator's box as a share of ``max_updates``, so 1 at the last
+        update the checks allow; 1 where no track is held. How close the track is to ending."""
+        if not self.active:
+            return 1.0
+        return min(1.0, self._updates / self.config.max_updates)
+
+    @property
     def active(self) -> bool:
         """Whether a track is held, i.e. whether :meth:`update` can return a box."""
         return self._backend is not None
