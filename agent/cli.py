@@ -109,6 +109,7 @@ TRAIN_FLAGS = (
     "time_input",
     "coverage_input",
     "trainee_input",
+    "budgets",
     "batch",
     "seq_len",
     "replay_steps",

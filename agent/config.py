@@ -214,6 +214,11 @@ class TrainConfig:
     meets only there; two runs with 0-2 validated no better on it (docs/agent.md)."""
     budget: int = 100
     """Time budget T of each episode; the step cap is 4 T, as in evaluation."""
+    budgets: tuple[int, ...] = ()
+    """Budgets to draw each training episode's T from, uniformly (for example ``100,240``:
+    the simulation's and the field's), so that the policy does not learn one budget's plan;
+    the observation's time is the share of the episode's own budget spent. Empty: every
+    episode has ``budget``. Evaluation during training uses ``budget``."""
     style: str = "flat"
     """How training (and its evaluation) scenes are photographed, as ``SceneConfig.style``."""
     texture_dir: str | None = None
@@ -274,6 +279,9 @@ class TrainConfig:
             raise ValueError("curriculum, curriculum_spread and eval_every must be >= 0")
         if self.coverage_input and not self.time_input:
             raise ValueError("coverage_input needs time_input")
+        if any(b < 1 for b in self.budgets):
+            raise ValueError(f"budgets must be >= 1, got {self.budgets}")
+        object.__setattr__(self, "budgets", tuple(int(b) for b in self.budgets))
         if self.trainee_input and not self.coverage_input:
             raise ValueError("trainee_input needs coverage_input")
         if self.decoys[0] > self.decoys[1]:

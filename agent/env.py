@@ -73,6 +73,9 @@ class OrbitEnv(gym.Env):
         )
         self._n = n
         self.space: ExplorationSpace | None = None
+        self.budget = self.config.budget
+        """The time budget T of the current episode (``options["budget"]``, else the config's)."""
+        self._max_steps = self.config.max_steps
 
     # -- episode ---------------------------------------------------------------------------
     def reset(
@@ -90,6 +93,11 @@ class OrbitEnv(gym.Env):
             raise ValueError(
                 f"the exploration space has {self.space.n_views} views, the orbit {self._n}"
             )
+        # A budget for this episode only (training on several budgets); the step cap follows.
+        self.budget = int(options.get("budget", self.config.budget))
+        if self.budget < 1:
+            raise ValueError(f"budget must be >= 1, got {self.budget}")
+        self._max_steps = self.config.max_steps * self.budget // self.config.budget
         start = options.get("start_view")
         if start is None:
             start = int(self.np_random.integers(self._n)) if self.config.random_start else 0
@@ -162,8 +170,8 @@ class OrbitEnv(gym.Env):
             self.P.append(self.ap)
             self.u.append(int(info.requested))
         r = reward(self.config, self.ap - previous, info.requested)
-        terminated = self.time >= self.config.budget
-        truncated = not terminated and self.steps >= self.config.max_steps
+        terminated = self.time >= self.budget
+        truncated = not terminated and self.steps >= self._max_steps
         return self._observation(), r, terminated, truncated, self._info(info)
 
     # -- views of the state ------------------------------------------------------------------
@@ -176,7 +184,7 @@ class OrbitEnv(gym.Env):
             self.config.orbit,
             self.view,
             self.time,
-            self.config.budget,
+            self.budget,
             self.boxed,
             current,
             self.tracker.age,

@@ -61,8 +61,11 @@ def reset_arguments(
         return reset_seed, {"space": fixed_space, "scene_seed": config.fixed_scene}
     lo, hi = config.decoys  # a stream of its own, so 0-0 leaves every other draw as it was
     decoys = int(np.random.default_rng([config.seed, episode, 2]).integers(lo, hi + 1))
-    return reset_seed, {"scene_seed": scene_seed, "n_obs": n_obs_at(config, episode),
-                        "decoys": decoys}  # fmt: skip
+    options = {"scene_seed": scene_seed, "n_obs": n_obs_at(config, episode), "decoys": decoys}
+    if config.budgets:  # likewise a stream of its own
+        pick = np.random.default_rng([config.seed, episode, 3]).integers(len(config.budgets))
+        options["budget"] = config.budgets[int(pick)]
+    return reset_seed, options
 
 
 def crossed(every: int, before: int, done: int) -> bool:

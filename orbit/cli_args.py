@@ -75,6 +75,15 @@ def parse_floats(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(message) from None
 
 
+def parse_ints(text: str) -> tuple[int, ...]:
+    """argparse type: a comma-separated list of whole numbers, possibly empty."""
+    try:
+        return tuple(int(n) for n in split_names(text))
+    except ValueError:
+        message = f"expected comma-separated whole numbers, got {text!r}"
+        raise argparse.ArgumentTypeError(message) from None
+
+
 def parse_bool(text: str) -> bool:
     """argparse type: yes/no, true/false, on/off or 1/0."""
     value = {"yes": True, "true": True, "on": True, "1": True,
@@ -112,6 +121,7 @@ TYPES: dict[str, Callable[[str], Any]] = {
     "tuple[int, int]": parse_range,
     "tuple[str, ...]": parse_names,
     "tuple[float, ...]": parse_floats,
+    "tuple[int, ...]": parse_ints,
 }
 """argparse types by a field's annotation (the configs use ``from __future__ import
 annotations``, so annotations are these strings)."""

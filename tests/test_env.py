@@ -204,3 +204,33 @@ def test_bad_action_and_bad_config_are_rejected(env: OrbitEnv) -> None:
         env.step(7)
     with pytest.raises(ValueError, match="max_steps"):
         EnvConfig(budget=50, max_steps=10)
+
+
+def test_an_episode_may_have_its_own_budget(env: OrbitEnv) -> None:
+    """Training on several budgets: ``options["budget"]`` sets T (and the time share) for one
+    episode; the next episode without it is back to the configured T."""
+    obs, _ = env.reset(seed=5, options={"scene_seed": 77, "budget": 4})
+    times = [float(obs["time"][0])]
+    for _ in range(4):
+        obs, _, terminated, truncated, _ = env.step(RIGHT)
+        times.append(float(obs["time"][0]))
+    assert terminated and not truncated and times == pytest.approx([0, 0.25, 0.5, 0.75, 1.0])
+    env.reset(seed=5, options={"scene_seed": 77})
+    assert env.budget == env.config.budget
+    with pytest.raises(ValueError, match="budget"):
+        env.reset(seed=5, options={"scene_seed": 77, "budget": 0})
+
+
+def test_training_draws_each_episode_budget_repeatably() -> None:
+    from agent.config import TrainConfig
+    from agent.schedule import reset_arguments
+
+    config = TrainConfig(budgets=(100, 240))
+    drawn = [reset_arguments(config, e)[1]["budget"] for e in range(40)]
+    assert set(drawn) == {100, 240}
+    assert drawn == [reset_arguments(config, e)[1]["budget"] for e in range(40)]
+    assert "budget" not in reset_arguments(TrainConfig(), 0)[1]
+    # Drawn from a stream of its own: the scenes are the runs' without budgets.
+    assert {k: v for k, v in reset_arguments(config, 3)[1].items() if k != "budget"} == (
+        reset_arguments(TrainConfig(), 3)[1]
+    )
