@@ -241,10 +241,7 @@ class DisagreementPolicy:
     def act(self, observation: Observation) -> int:
         best = best_detection(observation)
         previous, self._previous = self._previous, best
-        if tracked(observation):
-            self._asked_here = False
-            return RIGHT
-        if self._asked_here:
+        if tracked(observation) or self._asked_here:
             self._asked_here = False
             return RIGHT
         if previous is None or best is None or 1.0 - iou(previous, best) > self.threshold:

@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from scenes.style import Look, develop, texture_file
+from scenes.style import Look, Texture, develop, texture_file
 from scenes.world import Part, Scene, SceneObject
 
 
@@ -116,7 +116,7 @@ class Renderer:
         pb.resetSimulation(physicsClientId=cid)
         self._uids = {}
         look = scene.look
-        textured: list[tuple[int, int, object]] = []  # (uid, links, texture)
+        textured: list[tuple[int, int, Texture]] = []  # (uid, links, texture)
         if not subject_only:
             ground = pb.createVisualShape(
                 pb.GEOM_BOX,
@@ -139,7 +139,7 @@ class Renderer:
             if look is not None and look.objects[index] is not None:
                 textured.append((uid, len(obj.parts) - 1, look.objects[index]))
         for uid, links, texture in textured:
-            tid = pb.loadTexture(texture_file(texture), physicsClientId=cid)  # type: ignore[arg-type]
+            tid = pb.loadTexture(texture_file(texture), physicsClientId=cid)
             for link in range(-1, links):
                 pb.changeVisualShape(
                     uid, link, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1], physicsClientId=cid
@@ -235,8 +235,7 @@ def shoot(
 
     ``alone`` holds the subject only; the fraction is the subject's pixels in the full render
     over its pixels alone (``frame`` seeds a varied look's sensor noise). The second render is
-    skipped when the subject is not seen at all,
-    the common case behind an obstacle.
+    skipped when the subject is not seen at all, the common case behind an obstacle.
     """
     image, mask = full.render(eye, target, fov_deg, size, frame=frame)
     assert image is not None
