@@ -516,7 +516,7 @@ def test_train_flags_come_from_the_config() -> None:
         value = getattr(defaults, name)
         if isinstance(value, tuple):
             sep = "-" if len(value) == 2 and all(isinstance(v, int) for v in value) else ","
-            shown = sep.join(map(str, value))
+            shown = sep.join(map(str, value)) or "none"
         elif isinstance(value, bool):
             shown = "yes" if value else "no"
         else:
