@@ -88,10 +88,9 @@ def _summaries(data: dict[str, dict[str, np.ndarray]], idx: np.ndarray) -> dict[
         best = np.nanmax(np.stack([itbs[n] for n in baselines]), axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
             rows["agent"]["x_best"] = _interval(itbs["agent"] / best)
-            p_gap = data["agent"]["P_T"][idx].mean(axis=1) - (
-                data["orbit"]["P_T"][idx].mean(axis=1) if "orbit" in data else np.nan
-            )
-        rows["agent"]["P_T_minus_orbit"] = _interval(np.asarray(p_gap, dtype=float))
+    if "agent" in data and "orbit" in data:
+        gap = data["agent"]["P_T"][idx].mean(axis=1) - data["orbit"]["P_T"][idx].mean(axis=1)
+        rows["agent"]["P_T_minus_orbit"] = _interval(gap)
     return rows
 
 

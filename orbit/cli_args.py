@@ -66,22 +66,24 @@ def parse_names(text: str) -> tuple[str, ...]:
     return names
 
 
+def _numbers(text: str, cast: Callable[[str], Any], what: str) -> tuple[Any, ...]:
+    """A comma-separated list of ``cast`` values, possibly empty; ArgumentTypeError naming
+    ``what`` was expected."""
+    try:
+        return tuple(cast(n) for n in split_names(text))
+    except ValueError:
+        message = f"expected comma-separated {what}, got {text!r}"
+        raise argparse.ArgumentTypeError(message) from None
+
+
 def parse_floats(text: str) -> tuple[float, ...]:
     """argparse type: a comma-separated list of numbers, possibly empty (``--averages ''``)."""
-    try:
-        return tuple(float(n) for n in split_names(text))
-    except ValueError:
-        message = f"expected comma-separated numbers, got {text!r}"
-        raise argparse.ArgumentTypeError(message) from None
+    return _numbers(text, float, "numbers")
 
 
 def parse_ints(text: str) -> tuple[int, ...]:
     """argparse type: a comma-separated list of whole numbers, possibly empty."""
-    try:
-        return tuple(int(n) for n in split_names(text))
-    except ValueError:
-        message = f"expected comma-separated whole numbers, got {text!r}"
-        raise argparse.ArgumentTypeError(message) from None
+    return _numbers(text, int, "whole numbers")
 
 
 def parse_bool(text: str) -> bool:

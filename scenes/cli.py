@@ -20,6 +20,7 @@ from orbit.cli_args import (
     positive_int,
 )
 from scenes.bench import BenchConfig
+from scenes.style import STYLES
 from scenes.world import SUBJECTS
 
 log = logging.getLogger(__name__)
@@ -50,7 +51,7 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=non_negative_int, default=128, help="view side in pixels")
     p.add_argument(
         "--style",
-        choices=("flat", "varied"),
+        choices=STYLES,
         default="flat",
         help="flat colours (the paper's) or varied textures, light, camera and noise",
     )
