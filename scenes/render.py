@@ -176,7 +176,9 @@ class Renderer:
             fov=fov_deg, aspect=1.0, nearVal=NEAR_M, farVal=FAR_M, physicsClientId=cid
         )
         look = self.look
-        light = {"lightAmbientCoeff": 0.55, "lightDiffuseCoeff": 0.5}
+        # Every light setting is passed on every call: pybullet keeps the last value given, so
+        # a flat render after a varied one would otherwise take the varied light's colour.
+        light = {"lightAmbientCoeff": 0.55, "lightDiffuseCoeff": 0.5, "lightColor": [1, 1, 1]}
         if look is not None:
             light = {
                 "lightAmbientCoeff": look.ambient,

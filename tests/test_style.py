@@ -92,3 +92,10 @@ def test_bad_style_and_texture_dir_are_named(tmp_path) -> None:
     )  # fmt: skip
     assert run.returncode == 2 and "texture_dir" in run.stderr
     assert "Traceback" not in run.stderr and not (tmp_path / "out").exists()
+
+
+def test_a_flat_render_after_a_varied_one_is_the_same_as_before_it() -> None:
+    """The renderer is shared per process: a varied look's light must not stay behind."""
+    before = render_space(SceneConfig(), 0).views
+    render_space(SceneConfig(style="varied"), 3)
+    assert np.array_equal(render_space(SceneConfig(), 0).views, before)
