@@ -21,10 +21,12 @@ the scene and the frame, so a view renders the same every time.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import functools
 import hashlib
 import math
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -225,7 +227,10 @@ def texture_file(texture: Texture) -> str:
 
 @functools.cache
 def _texture_dir() -> Path:
-    return Path(tempfile.mkdtemp(prefix="curiosity-textures-"))
+    """A temporary directory for this process's texture PNGs, removed when it exits."""
+    path = Path(tempfile.mkdtemp(prefix="curiosity-textures-"))
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
 
 
 def develop(

@@ -18,6 +18,8 @@ import logging
 import os
 import shutil
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Coroutine, Iterator
@@ -28,7 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from curiosity_cli import build_parser, main
+from curiosity_cli import build_parser
 from flight.broker import free_port
 from flight.cli import fly_sitl
 from flight.console import ConsoleConfig, console_thread
@@ -232,8 +234,11 @@ def test_annotate_a_scene_through_the_page(tmp_path: Path, page: Any) -> None:
     scene, port = tmp_path / "scene", free_port()
     write_space(tiny_space(), scene, annotated=False)
     set_annotation(scene, 2, None, "earlier")  # answered in an earlier session: not asked again
-    with ThreadPoolExecutor(1) as pool:
-        session = pool.submit(main, ["annotate", str(scene), "--port", str(port)])
+    # A subprocess, not a thread: should the page fail, ``finally`` can stop the session,
+    # which otherwise waits for its answers forever.
+    cli = [sys.executable, "-c", "import sys, curiosity_cli; sys.exit(curiosity_cli.main())"]
+    session = subprocess.Popen([*cli, "annotate", str(scene), "--port", str(port)])
+    try:
         open_console(page, f"http://127.0.0.1:{port}/")
         wait_pending(page, 1)
         assert page.evaluate("current.request.step") == 0
@@ -241,7 +246,11 @@ def test_annotate_a_scene_through_the_page(tmp_path: Path, page: Any) -> None:
         page.click("#send-box")
         page.wait_for_function("current !== null && current.request.step === 2 && image")
         page.click("#not-visible")
-        assert session.result(timeout=20) == 0
+        assert session.wait(timeout=20) == 0
+    finally:
+        if session.poll() is None:
+            session.kill()
+            session.wait()
     doc = read_document(scene)
     assert all(img["annotated"] for img in doc["images"])
     assert [img.get("annotated_by") for img in doc["images"]] == ["console", "earlier", "console"]
