@@ -107,6 +107,36 @@ def bootstrap(results: dict[str, Any], seed: int = 0) -> dict[str, Any]:
     return out
 
 
+def worst_episodes(results: dict[str, Any], floor: float = 0.5, orbit_high: float = 0.9) -> str:
+    """A table of each strategy's worst episode (lowest P_T), with orbit's P_T on the same
+    episode, and how many episodes end below ``floor`` where orbit ends at ``orbit_high`` or
+    more: a strategy should never do much worse on a scene than flying round it asking at
+    every view. Empty without orbit."""
+    if "orbit" not in results["strategies"]:
+        return ""
+    t = int(results["config"]["budget"])
+
+    def by_index(name: str) -> list[dict[str, Any]]:
+        return sorted(results["strategies"][name]["episodes"], key=lambda e: e["index"])
+
+    orbit_p = padded_curves(by_index("orbit"), t)[0][:, t]
+    lines = [f"### Worst episodes (P_T < {floor} where orbit's P_T >= {orbit_high})", "",
+             "| Strategy | worst P_T | episode | orbit's P_T there | below the floor |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for name in results["strategies"]:
+        episodes = by_index(name)
+        p_t = padded_curves(episodes, t)[0][:, t]
+        k = int(np.argmin(p_t))
+        ep = episodes[k]
+        scene = str(ep.get("scene") or "").rstrip("/").split("/")[-1] or f"seed {ep['seed']}"
+        bad = int(np.sum((p_t < floor) & (orbit_p >= orbit_high)))
+        lines.append(
+            f"| {name} | {p_t[k]:.3f} | {scene}, start {ep['start_view']} | {orbit_p[k]:.3f} "
+            f"| {bad} of {len(p_t)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _cell(interval: list[float] | None, suffix: str = "") -> str:
     return "n/a" if interval is None else f"{interval[0]:.3g}{suffix} to {interval[1]:.3g}{suffix}"
 

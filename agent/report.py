@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from agent.intervals import bootstrap, format_intervals
+from agent.intervals import bootstrap, format_intervals, worst_episodes
 from orbit.durable import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -100,7 +100,7 @@ def write_results(results: dict[str, Any], out_dir: Path) -> list[Path]:
     table_path = out_dir / "table.md"
     table_path.write_text(format_table(results))
     intervals_path = out_dir / "intervals.md"
-    intervals_path.write_text(format_intervals(bootstrap(results)))
+    intervals_path.write_text(format_intervals(bootstrap(results)) + "\n" + worst_episodes(results))
     paths = [json_path, table_path, intervals_path, *write_plots(results, out_dir)]
     log.info("wrote %s", ", ".join(str(p) for p in paths))
     return paths

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agent.intervals import bootstrap, format_intervals, padded_curves
+from agent.intervals import bootstrap, format_intervals, padded_curves, worst_episodes
 
 T = 10
 
@@ -16,7 +16,7 @@ def episode(index: int, gain: float, asks: int, scene: str = "", p0: float = 0.2
     """An episode whose AP rises linearly by ``gain`` after its first step, with ``asks``."""
     p = [p0, p0] + [p0 + gain * k / (T - 1) for k in range(1, T)]
     u = [1] * asks + [0] * (T - asks)
-    return {"index": index, "seed": index, "scene": scene, "P": p, "u": u}
+    return {"index": index, "seed": index, "scene": scene, "start_view": 0, "P": p, "u": u}
 
 
 def results(**strategies: list[dict[str, Any]]) -> dict[str, Any]:
@@ -71,3 +71,15 @@ def test_strategies_that_ran_other_episodes_are_refused() -> None:
     data = results(orbit=[episode(0, 0.1, 1, "/a/")], agent=[episode(0, 0.1, 1, "/b/")])
     with pytest.raises(ValueError, match="other episodes"):
         bootstrap(data)
+
+
+def test_worst_episodes_count_falls_below_half_where_orbit_ends_high() -> None:
+    # orbit gains 0.75 on every episode (P_T 0.95); the agent gains 0.75 except on episode 2,
+    # where it gains nothing (P_T 0.2), and on episode 3, where it ends at 0.55.
+    orbit = [episode(i, 0.75, 5) for i in range(4)]
+    agent = [episode(0, 0.75, 1), episode(1, 0.75, 1), episode(2, 0.0, 1), episode(3, 0.35, 1)]
+    text = worst_episodes(results(orbit=orbit, agent=agent))
+    rows = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()[4:]}
+    assert rows["agent"] == "| agent | 0.200 | seed 2, start 0 | 0.950 | 1 of 4 |"
+    assert rows["orbit"].endswith("| 0 of 4 |")
+    assert worst_episodes(results(agent=agent)) == ""
