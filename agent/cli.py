@@ -59,18 +59,49 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scenes", nargs="+", type=Path, default=(), metavar="DIR", help="recorded scene dirs"
     )
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        type=Path,
+        default=(),
+        metavar="DIR",
+        help="write one evaluation from these earlier ones of the same plan (other strategies; "
+        "their settings are used and the other flags ignored) instead of running episodes",
+    )
     p.add_argument("--out", type=Path, required=True, help="output directory")
 
 
+def _merge_evaluations(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict:
+    import json
+
+    from agent.evaluate import merge_results
+
+    parts = []
+    for directory in args.merge:
+        path = directory / "results.json"
+        try:
+            part = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            parser.error(f"--merge: {path} cannot be read ({exc})")
+        if not isinstance(part, dict) or not {"config", "strategies"} <= part.keys():
+            parser.error(f"--merge: {path} is not an evaluation's results.json")
+        parts.append(part)
+    try:
+        return merge_results(parts)
+    except ValueError as exc:
+        parser.error(f"--merge: {exc}")
+
+
 def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from agent.behaviour import write_behaviour
     from agent.evaluate import check_scenes, check_strategies, evaluate
-    from agent.report import format_table, write_results
     from orbit.coco import RecordingError
     from trainee.factory import DETECTORS
 
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a directory")
+    if args.merge:
+        results = _merge_evaluations(args, parser)
+        return _report(results, args.out)
     try:
         scenes = tuple(str(d) for d in args.scenes)
         config = EvalConfig(**given_values(args, EVAL_FLAGS), scenes=scenes)
@@ -89,10 +120,16 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
         check_scenes(config.scenes, env_config.orbit.n_views, env_config.scene.image_size)
     except RecordingError as exc:
         parser.error(f"--scenes: {exc}")
-    results = evaluate(config)
-    paths = write_results(results, args.out)
-    paths.append(write_behaviour(results, args.out))
-    log.info("results in %s (%s)", args.out, ", ".join(p.name for p in paths))
+    return _report(evaluate(config), args.out)
+
+
+def _report(results: dict, out: Path) -> int:
+    from agent.behaviour import write_behaviour
+    from agent.report import format_table, write_results
+
+    paths = write_results(results, out)
+    paths.append(write_behaviour(results, out))
+    log.info("results in %s (%s)", out, ", ".join(p.name for p in paths))
     print(format_table(results), end="")
     print(paths[-1].read_text(), end="")
     return 0

@@ -216,6 +216,36 @@ def add_imp_vs_random(strategies: dict[str, dict[str, Any]]) -> None:
         summary["imp_vs_random"] = None if itb is None or not base else float(itb / base)
 
 
+def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One evaluation from ``parts`` (``results.json`` contents) that ran different strategies
+    on the same plan, for example a newly trained agent against baselines evaluated before:
+    the episodes are the same, so the tables and the paired intervals are as if run together.
+    ValueError if the plans or the settings differ, or a strategy is in two parts."""
+    if not parts:
+        raise ValueError("nothing to merge")
+
+    def settings(results: dict[str, Any]) -> dict[str, Any]:
+        ignored = ("strategies", "checkpoint", "workers")
+        return {k: v for k, v in results["config"].items() if k not in ignored}
+
+    first, strategies, checkpoint = parts[0], {}, parts[0]["config"].get("checkpoint")
+    for k, part in enumerate(parts):
+        if part.get("plan") != first.get("plan") or settings(part) != settings(first):
+            differ = sorted(
+                key for key in settings(first) if settings(first)[key] != settings(part).get(key)
+            )
+            raise ValueError(f"evaluation {k + 1} ran another plan than the first ({differ})")
+        for name, summary in part["strategies"].items():
+            if name in strategies:
+                raise ValueError(f"strategy {name} is in more than one evaluation")
+            strategies[name] = summary
+        if "agent" in part["strategies"]:
+            checkpoint = part["config"].get("checkpoint")
+    add_imp_vs_random(strategies)
+    config = dict(first["config"], strategies=list(strategies), checkpoint=checkpoint)
+    return {"config": config, "plan": first.get("plan"), "strategies": strategies}
+
+
 # -- running ---------------------------------------------------------------------------------
 @dataclass
 class _Runner:
@@ -305,6 +335,7 @@ __all__ = [
     "build_policy",
     "evaluate",
     "format_table",
+    "merge_results",
     "plan_episodes",
     "run_episode",
     "summarize",

@@ -230,6 +230,49 @@ def test_command_runs_recorded_scenes_from_evenly_spaced_starts(
     assert all(e["u"] == [1, 0, 0] for e in episodes)
 
 
+def test_merged_evaluations_equal_one_run_of_all_their_strategies(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], rendered: Rendered
+) -> None:
+    from orbit.coco import write_space
+    from scenes.world import SceneConfig
+
+    write_space(rendered.space(SceneConfig(), 5), tmp_path / "scene")
+
+    def run(strategies: str, out: str, budget: str = "4") -> list[str]:
+        argv = ["evaluate", "--strategies", strategies, "--scenes", str(tmp_path / "scene")]
+        return [*argv, "--starts", "2", "--budget", budget, "--out", str(tmp_path / out)]
+
+    for strategies, out in (("jump7,random", "both"), ("jump7", "a"), ("random", "b")):
+        assert main(run(strategies, out)) == 0
+    merge = ["evaluate", "--merge", str(tmp_path / "a"), str(tmp_path / "b")]
+    assert main([*merge, "--out", str(tmp_path / "merged")]) == 0
+    both, merged = (
+        json.loads((tmp_path / d / "results.json").read_text()) for d in ("both", "merged")
+    )
+    assert merged["strategies"] == both["strategies"] and merged["plan"] == both["plan"]
+    assert (tmp_path / "merged" / "intervals.md").read_text() == (
+        tmp_path / "both" / "intervals.md"
+    ).read_text()
+    capsys.readouterr()
+    assert main(run("orbit", "other", budget="3")) == 0
+    for dirs, message in (
+        (["a", "other"], "--merge: evaluation 2 ran another plan than the first (['budget'"),
+        (["a", "a"], "--merge: strategy jump7 is in more than one evaluation"),
+        (["a", "missing"], "missing/results.json cannot be read"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(
+                [
+                    "evaluate",
+                    "--merge",
+                    *(str(tmp_path / d) for d in dirs),
+                    "--out",
+                    str(tmp_path / "x"),
+                ]
+            )
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
 def test_default_strategies_are_the_baselines() -> None:
     """Options not given take EvalConfig's defaults (the paper's baselines, T = 100)."""
     from agent.cli import EVAL_FLAGS
