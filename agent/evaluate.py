@@ -229,11 +229,11 @@ def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
         return {k: v for k, v in results["config"].items() if k not in ignored}
 
     first, strategies, checkpoint = parts[0], {}, parts[0]["config"].get("checkpoint")
+    expected = settings(first)
     for k, part in enumerate(parts):
-        if part.get("plan") != first.get("plan") or settings(part) != settings(first):
-            differ = sorted(
-                key for key in settings(first) if settings(first)[key] != settings(part).get(key)
-            )
+        if part.get("plan") != first.get("plan") or settings(part) != expected:
+            given = settings(part)
+            differ = sorted(key for key in expected if expected[key] != given.get(key))
             raise ValueError(f"evaluation {k + 1} ran another plan than the first ({differ})")
         for name, summary in part["strategies"].items():
             if name in strategies:

@@ -37,6 +37,18 @@ def padded_curves(episodes: list[dict[str, Any]], budget: int) -> tuple[np.ndarr
     return np.asarray(curves, dtype=float), np.asarray(asks, dtype=float)
 
 
+def scene_name(episode: dict[str, Any]) -> str:
+    """The recorded scene directory's name an episode ran on ("" for a simulated scene)."""
+    return str(episode.get("scene") or "").rstrip("/").split("/")[-1]
+
+
+def final_p(results: dict[str, Any], name: str) -> tuple[list[dict[str, Any]], np.ndarray]:
+    """Strategy ``name``'s episodes in plan order and their P_T (truncated ones padded)."""
+    t = int(results["config"]["budget"])
+    episodes = sorted(results["strategies"][name]["episodes"], key=lambda e: e["index"])
+    return episodes, padded_curves(episodes, t)[0][:, t]
+
+
 def _per_episode(results: dict[str, Any]) -> tuple[dict[str, dict[str, np.ndarray]], list[str]]:
     """Per strategy, aligned by plan index: P_T, P_T - P_1 and sum u of every episode; and each
     episode's scene name ("" for simulated scenes)."""
@@ -46,7 +58,7 @@ def _per_episode(results: dict[str, Any]) -> tuple[dict[str, dict[str, np.ndarra
         episodes = sorted(summary["episodes"], key=lambda e: e["index"])
         p, u = padded_curves(episodes, t)
         out[name] = {"P_T": p[:, t], "gain": p[:, t] - p[:, 1], "u": u.sum(axis=1)}
-        names = [str(e.get("scene") or "").rstrip("/").split("/")[-1] for e in episodes]
+        names = [scene_name(e) for e in episodes]
         if scenes is not None and names != scenes:
             raise ValueError(f"strategy {name} ran other episodes than the first strategy")
         scenes = names
@@ -114,21 +126,15 @@ def worst_episodes(results: dict[str, Any], floor: float = 0.5, orbit_high: floa
     every view. Empty without orbit."""
     if "orbit" not in results["strategies"]:
         return ""
-    t = int(results["config"]["budget"])
-
-    def by_index(name: str) -> list[dict[str, Any]]:
-        return sorted(results["strategies"][name]["episodes"], key=lambda e: e["index"])
-
-    orbit_p = padded_curves(by_index("orbit"), t)[0][:, t]
+    orbit_p = final_p(results, "orbit")[1]
     lines = [f"### Worst episodes (P_T < {floor} where orbit's P_T >= {orbit_high})", "",
              "| Strategy | worst P_T | episode | orbit's P_T there | below the floor |",
              "|---|---|---|---|---|"]  # fmt: skip
     for name in results["strategies"]:
-        episodes = by_index(name)
-        p_t = padded_curves(episodes, t)[0][:, t]
+        episodes, p_t = final_p(results, name)
         k = int(np.argmin(p_t))
         ep = episodes[k]
-        scene = str(ep.get("scene") or "").rstrip("/").split("/")[-1] or f"seed {ep['seed']}"
+        scene = scene_name(ep) or f"seed {ep['seed']}"
         bad = int(np.sum((p_t < floor) & (orbit_p >= orbit_high)))
         lines.append(
             f"| {name} | {p_t[k]:.3f} | {scene}, start {ep['start_view']} | {orbit_p[k]:.3f} "

@@ -18,17 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from agent.intervals import PRIVILEGED, bootstrap, padded_curves
+from agent.intervals import PRIVILEGED, bootstrap, final_p, scene_name
 
 
 def _subset(results: dict[str, Any], names: list[str]) -> dict[str, Any]:
     return dict(results, strategies={n: results["strategies"][n] for n in names})
-
-
-def _p_t(results: dict[str, Any], name: str) -> np.ndarray:
-    t = int(results["config"]["budget"])
-    episodes = sorted(results["strategies"][name]["episodes"], key=lambda e: e["index"])
-    return padded_curves(episodes, t)[0][:, t]
 
 
 def row(name: str, results: dict[str, Any]) -> str:
@@ -47,7 +41,7 @@ def row(name: str, results: dict[str, Any]) -> str:
     gap = bootstrap(_subset(results, ["orbit", "agent"]))["all"]["agent"]["P_T_minus_orbit"]
     cells.append(f"{s['orbit']['P_T']:.3f}: {agent['P_T'] - s['orbit']['P_T']:+.3f}")
     cells.append(f"{gap[0]:+.3f} to {gap[1]:+.3f}")
-    p_agent, p_orbit = _p_t(results, "agent"), _p_t(results, "orbit")
+    p_agent, p_orbit = final_p(results, "agent")[1], final_p(results, "orbit")[1]
     k = int(np.argmin(p_agent))
     bad = int(np.sum((p_agent < 0.5) & (p_orbit >= 0.9)))
     cells.append(f"{p_agent[k]:.3f} (orbit {p_orbit[k]:.3f}); {bad}")
@@ -58,18 +52,15 @@ def per_scene(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """``results`` split by recorded scene (empty for simulated scenes or a single scene)."""
     from agent.evaluate import add_imp_vs_random, summarize
 
-    def scene(ep: dict[str, Any]) -> str:
-        return str(ep.get("scene") or "").rstrip("/").split("/")[-1]
-
     episodes = {n: v["episodes"] for n, v in results["strategies"].items()}
-    names = sorted({scene(e) for e in next(iter(episodes.values()))})
+    names = sorted({scene_name(e) for e in next(iter(episodes.values()))})
     if len(names) < 2:
         return {}
-    out = {}
+    t, out = int(results["config"]["budget"]), {}
     for name in names:
-        t = int(results["config"]["budget"])
         strategies = {
-            n: summarize([e for e in eps if scene(e) == name], t) for n, eps in episodes.items()
+            n: summarize([e for e in eps if scene_name(e) == name], t)
+            for n, eps in episodes.items()
         }
         add_imp_vs_random(strategies)
         out[name] = dict(results, strategies=strategies)
