@@ -248,7 +248,8 @@ class VehicleLink:
         return pose
 
     async def wait_until(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
-        """Poll the cache until ``pred()``; :class:`LinkLost` or :class:`LinkError` on timeout."""
+        """Poll the cache until ``pred()``; :class:`LinkLost` or :class:`LinkError` on timeout,
+        saying where the vehicle was then (so that a field log shows why it never got there)."""
         try:
             async with asyncio.timeout(timeout):
                 while True:
@@ -257,7 +258,17 @@ class VehicleLink:
                         return
                     await asyncio.sleep(0.02)
         except TimeoutError:
-            raise LinkError(f"timed out after {timeout:g} s waiting for {what}") from None
+            raise LinkError(
+                f"timed out after {timeout:g} s waiting for {what} ({self.describe()})"
+            ) from None
+
+    def describe(self) -> str:
+        """The vehicle's state in a few words: altitude, armed, mode, landed state."""
+        p = self.pose
+        where = f"at {p.rel_alt_m:.1f} m" if p is not None else "no position"
+        mode = self.flight_mode.name if self.flight_mode is not None else "mode unknown"
+        landed = self.landed.name if self.landed is not None else "landed state unknown"
+        return f"{where}, {'armed' if self.armed else 'disarmed'}, {mode}, {landed}"
 
     # --- pre-flight and flight ---
 
