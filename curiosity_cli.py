@@ -30,6 +30,7 @@ COMMANDS = (
     Command("bench", "scenes.cli", "benchmark a component and print JSON"),
     Command("evaluate", "agent.cli", "compare strategies on the same episodes (tables, plots)"),
     Command("train", "agent.cli", "train the curiosity agent (recurrent double dueling DQN)"),
+    Command("sweep", "agent.sweep_cli", "train runs over seeds and settings (Ray), summarised"),
     Command("export", "agent.cli", "export a training checkpoint's policy (the shipped agent)"),
     Command("sitl", "sitl.cli", "run the simulated vehicle, camera, world and operator"),
     Command("fly", "flight.cli", "fly the curiosity orbit mission (MAVSDK); --sitl: a demo"),

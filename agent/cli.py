@@ -9,19 +9,51 @@ Heavy imports (torch, the renderer) stay inside the ``run_*`` functions.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 from pathlib import Path
 
-from agent.config import EvalConfig, TrainConfig
+from agent.config import ClusterConfig, EvalConfig, TrainConfig
 from orbit.cli_args import (
     add_config_flags,
     config_error,
+    flag_of,
     given_values,
     non_negative_int,
     positive_int,
 )
 
 log = logging.getLogger(__name__)
+
+CLUSTER_FLAGS = {"address": "--ray"}
+"""ClusterConfig's address is given as --ray; its other fields by their own names."""
+
+
+def add_cluster_arguments(p: argparse.ArgumentParser, names: tuple[str, ...]) -> None:
+    """``--ray ADDRESS`` and the named ClusterConfig fields (the ``ray`` extra)."""
+    group = p.add_argument_group("Ray (pip install -e .[ray])")
+    add_config_flags(group, ClusterConfig, ("address", *names), {"actors": positive_int,
+                     "jobs_per_actor": positive_int, "weights_every": positive_int},
+                     CLUSTER_FLAGS)  # fmt: skip
+
+
+def cluster_from(
+    args: argparse.Namespace, parser: argparse.ArgumentParser, names: tuple[str, ...]
+) -> ClusterConfig | None:
+    """The ClusterConfig of the Ray flags given, or None without ``--ray`` (a local run); an
+    argument error where Ray is not installed or a Ray flag comes without ``--ray``."""
+    given = given_values(args, ("address", *names))
+    if "address" not in given:
+        if given:
+            parser.error(f"{', '.join(flag_of(n) for n in given)}: only with --ray")
+        return None
+    if importlib.util.find_spec("ray") is None:
+        parser.error("--ray: Ray is not installed (pip install -e .[ray])")
+    try:
+        return ClusterConfig(**given)
+    except ValueError as exc:
+        config_error(parser, exc, ("address", *names), CLUSTER_FLAGS)
+
 
 EVAL_FLAGS = (
     "strategies",
@@ -69,6 +101,7 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         "their settings are used and the other flags ignored) instead of running episodes",
     )
     p.add_argument("--out", type=Path, required=True, help="output directory")
+    add_cluster_arguments(p, ("actors",))
 
 
 def _merge_evaluations(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict:
@@ -99,6 +132,7 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
 
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a directory")
+    cluster = cluster_from(args, parser, ("actors",))
     if args.merge:
         results = _merge_evaluations(args, parser)
         return _report(results, args.out)
@@ -120,7 +154,7 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
         check_scenes(config.scenes, env_config.orbit.n_views, env_config.scene.image_size)
     except RecordingError as exc:
         parser.error(f"--scenes: {exc}")
-    return _report(evaluate(config), args.out)
+    return _report(evaluate(config, cluster=cluster), args.out)
 
 
 def _report(results: dict, out: Path) -> int:
@@ -205,6 +239,10 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         help="stop with a checkpoint once this many episodes are done, as if interrupted "
         "(the schedules still follow --episodes); --resume continues",
     )
+    add_cluster_arguments(p, TRAIN_CLUSTER_FLAGS)
+
+
+TRAIN_CLUSTER_FLAGS = ("actors", "jobs_per_actor", "weights_every")
 
 
 def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -215,6 +253,7 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from agent.training_support import ADDED_FIELDS
 
     given = given_values(args, TRAIN_FLAGS)
+    cluster = cluster_from(args, parser, TRAIN_CLUSTER_FLAGS)
     if args.no_rerun:
         given["rerun"] = False
     ckpt = args.out / "checkpoint.pt"
@@ -236,7 +275,14 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except ValueError as exc:
         config_error(parser, exc, TRAIN_FLAGS)
     try:
-        path = train(config, args.out, resume=args.resume, stop_after=args.stop_after)
+        if cluster is None:
+            path = train(config, args.out, resume=args.resume, stop_after=args.stop_after)
+        else:
+            from agent.distributed import train_distributed
+
+            path = train_distributed(
+                config, cluster, args.out, resume=args.resume, stop_after=args.stop_after
+            )
     except CheckpointError as exc:  # without --resume only --init-from reads a checkpoint
         parser.error(f"{'--resume' if args.resume else '--init-from'}: {exc}")
     print(path)

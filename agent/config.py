@@ -1,6 +1,7 @@
 """The agent's configurations, one frozen dataclass per component, each the single source of
 its defaults: the environment's episode rules (:class:`EnvConfig`), an evaluation session
-(:class:`EvalConfig`) and a training run (:class:`TrainConfig`).
+(:class:`EvalConfig`), a training run (:class:`TrainConfig`) and how a run spreads over a Ray
+cluster (:class:`ClusterConfig`).
 
 They import neither torch nor Gymnasium nor the renderer, so the ``curiosity`` command builds
 its flags from them (:mod:`orbit.cli_args`) and ``--help`` stays instant.
@@ -316,3 +317,32 @@ class TrainConfig:
             w_p=self.w_p,
             detector=self.detector,
         )
+
+
+@dataclass(frozen=True)
+class ClusterConfig:
+    """How ``curiosity train``, ``evaluate`` and ``sweep`` spread over a Ray cluster (the
+    ``ray`` extra). Not part of a run's configuration: a run may resume on another cluster."""
+
+    address: str = "auto"
+    """The Ray cluster: auto joins the one `ray start` runs on this machine (or RAY_ADDRESS)
+    and else starts a local one; local always starts a local one; else a head's HOST:PORT."""
+    actors: int = 2
+    """Processes that play episodes (train), evaluation workers (evaluate) or concurrent runs
+    (sweep)."""
+    jobs_per_actor: int = 2
+    """Rounds queued at each training actor, so that it does not wait for the learner between
+    rounds (more: its weights are staler)."""
+    weights_every: int = 8
+    """Gradient updates between two broadcasts of the learner's weights to the actors."""
+    cpus_per_actor: float = 1.0
+    """CPUs Ray reserves for each actor (the learner runs in the driver, outside them)."""
+
+    def __post_init__(self) -> None:
+        for name in ("actors", "jobs_per_actor", "weights_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.cpus_per_actor <= 0:
+            raise ValueError(f"cpus_per_actor must be > 0, got {self.cpus_per_actor}")
+        if not self.address:
+            raise ValueError("address must name a cluster, auto or local")

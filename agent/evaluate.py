@@ -15,6 +15,7 @@ determines its episode, which is what lets ``workers > 1`` give results identica
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import logging
 import multiprocessing
 from dataclasses import asdict, dataclass, field
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from agent.config import EvalConfig
+from agent.config import ClusterConfig, EvalConfig
 from agent.env import OrbitEnv
 from agent.intervals import padded_curves
 from agent.oracle import OraclePolicy
@@ -248,7 +249,7 @@ def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
 
 # -- running ---------------------------------------------------------------------------------
 @dataclass
-class _Runner:
+class EpisodeRunner:
     """One process's environment and loaded scenes, reused across its jobs."""
 
     config: EvalConfig
@@ -265,7 +266,7 @@ class _Runner:
         return run_episode(strategy, self.env, policy, item, self.spaces)
 
 
-_WORKER: _Runner | None = None
+_WORKER: EpisodeRunner | None = None
 
 
 def _init_worker(config: EvalConfig) -> None:
@@ -273,7 +274,7 @@ def _init_worker(config: EvalConfig) -> None:
 
     global _WORKER
     torch.set_num_threads(1)  # the pool is the parallelism; threads would only contend
-    _WORKER = _Runner(config)
+    _WORKER = EpisodeRunner(config)
 
 
 def _worker_job(strategy: str, item: PlanItem) -> dict[str, Any]:
@@ -281,8 +282,13 @@ def _worker_job(strategy: str, item: PlanItem) -> dict[str, Any]:
     return _WORKER.run(strategy, item)
 
 
-def evaluate(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
-    """Run every strategy on the planned episodes; returns ``{"config", "strategies"}``."""
+def evaluate(
+    config: EvalConfig, progress: bool = True, cluster: ClusterConfig | None = None
+) -> dict[str, Any]:
+    """Run every strategy on the planned episodes; returns ``{"config", "strategies"}``.
+
+    ``config.workers`` > 1 runs episodes in a local process pool; ``cluster`` on a Ray
+    cluster (:mod:`agent.cluster`). Either way the results are those of one worker."""
     env_config = config.env_config()
     check_strategies(config.strategies, config.checkpoint)
     spaces = check_scenes(config.scenes, env_config.orbit.n_views, env_config.scene.image_size)
@@ -290,8 +296,15 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     jobs = [(s, item) for s in config.strategies for item in plan]
     done: dict[tuple[str, int], dict[str, Any]] = {}
     bar = tqdm(total=len(jobs), desc="evaluate", unit="episode", disable=not progress)
-    if config.workers == 1:
-        runner = _Runner(config, spaces=spaces)
+    if cluster is not None:
+        from agent.cluster import connected, evaluate_on_ray
+
+        with connected(cluster):
+            done = evaluate_on_ray(
+                functools.partial(EpisodeRunner, config), cluster, jobs, bar.update
+            )
+    elif config.workers == 1:
+        runner = EpisodeRunner(config, spaces=spaces)
         for strategy, item in jobs:
             done[strategy, item.index] = runner.run(strategy, item)
             bar.update()
@@ -330,6 +343,7 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
 
 
 __all__ = [
+    "EpisodeRunner",
     "PlanItem",
     "add_imp_vs_random",
     "build_policy",

@@ -161,6 +161,9 @@ def load_training_state(
         optimizer.load_state_dict(state["optimizer"])
     except (RuntimeError, ValueError, KeyError) as exc:
         raise CheckpointError(f"{ckpt_path}: does not fit the agent ({exc})") from exc
+    previous = previous_replay(replay_path)
+    if previous.is_file() and _replay_token(previous) == state["replay_token"]:
+        replay_path = previous  # killed after the replay was written, before its checkpoint
     if not replay_path.is_file():
         raise CheckpointError(f"{ckpt_path}: its replay {replay_path} is missing")
     try:
@@ -174,6 +177,20 @@ def load_training_state(
             f"({state['replay_token']!r})"
         )
     return str(state.get("recording_id", ""))
+
+
+def previous_replay(replay_path: Path) -> Path:
+    """Where the replay of the checkpoint on disk waits while a newer one is written."""
+    return replay_path.with_name(replay_path.stem + ".previous" + replay_path.suffix)
+
+
+def _replay_token(path: Path) -> str | None:
+    """The token stored in a replay file, read without loading its arrays (None: unreadable)."""
+    try:
+        with np.load(path) as arrays:
+            return str(arrays["token"]) if "token" in arrays.files else None
+    except (ValueError, OSError, KeyError):
+        return None
 
 
 def episode_return(p: list[float], u: list[int], env: OrbitEnv) -> float:
@@ -228,5 +245,6 @@ __all__ = [
     "checkpoint_state",
     "deterministic",
     "load_training_state",
+    "previous_replay",
     "to_tensors",
 ]

@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # Installs Curiosity into ./.venv with everything it needs, on a fresh Debian/Ubuntu machine.
 #   scripts/install.sh           the project and its runtime dependencies
-#   scripts/install.sh --test    plus the test tools and the system packages the tests use
+#   scripts/install.sh --ray     plus Ray, for curiosity train/evaluate/sweep --ray
+#   scripts/install.sh --test    plus Ray, the test tools and the system packages the tests use
 set -euo pipefail
 cd "$(dirname "$0")/.."
 extras=""
-if [[ "${1:-}" == "--test" ]]; then
-  extras="[test]"
+if [[ "${1:-}" == "--ray" ]]; then
+  extras="[ray]"
+elif [[ "${1:-}" == "--test" ]]; then
+  extras="[test,ray]"
   # The integration tests start a real MQTT broker, and drive the operator console in Debian's
   # chromium (Playwright uses it as is: no browser download).
   missing=()
@@ -14,6 +17,8 @@ if [[ "${1:-}" == "--test" ]]; then
   [[ -x /usr/bin/chromium ]] || missing+=(chromium)
   # The PX4 SITL tests unpack ../shared/px4's .tar.zst.
   command -v zstd >/dev/null 2>&1 || missing+=(zstd)
+  # The Ray tests find actor processes by name.
+  command -v pgrep >/dev/null 2>&1 || missing+=(procps)
   if [[ ${#missing[@]} -gt 0 ]]; then
     sudo=""
     [[ $(id -u) -eq 0 ]] || sudo="sudo"

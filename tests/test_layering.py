@@ -77,12 +77,37 @@ def test_no_module_import_circle() -> None:
             assert visit(module, []) is None
 
 
+RAY_MODULES = {"agent.cluster", "agent.distributed", "agent.sweep"}
+"""The only modules that import Ray (an optional extra), and only ``curiosity train``,
+``evaluate`` and ``sweep`` given ``--ray`` load them."""
+
+
+def test_only_the_cluster_modules_import_ray() -> None:
+    users = set()
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            tree = ast.parse(path.read_text())
+            for node in ast.walk(tree):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+                if isinstance(node, ast.ImportFrom) and node.module:
+                    names = [node.module]
+                if any(n.split(".")[0] == "ray" for n in names):
+                    users.add(".".join(path.relative_to(ROOT).with_suffix("").parts))
+    assert users and users <= RAY_MODULES
+
+
+def test_the_command_line_loads_no_ray_until_asked() -> None:
+    code = "import sys, curiosity_cli; curiosity_cli.build_parser(); print('ray' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 @pytest.mark.parametrize("module", ["flight.mission", "flight.cli", "agent.policies"])
 def test_the_flight_path_loads_no_simulator(module: str) -> None:
     code = (
         f"import sys, {module}; "
         "print(sorted({m.split('.')[0] for m in sys.modules} & "
-        "{'gymnasium', 'pybullet', 'scenes', 'sitl', 'torch'}))"
+        "{'gymnasium', 'pybullet', 'scenes', 'sitl', 'torch', 'ray'}))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
