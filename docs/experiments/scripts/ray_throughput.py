@@ -2,6 +2,7 @@
 actors, side by side in one run on this machine, with the learner's costs.
 
     python docs/experiments/scripts/ray_throughput.py --episodes 32 --actors 2
+    python docs/experiments/scripts/ray_throughput.py --texture-dir ../shared/data/coco128
 
 Each mode trains the same configuration (the defaults, with learning from the 400th step so
 that updates run, no periodic evaluation and one checkpoint at the end) into its own
@@ -56,6 +57,12 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--threads", default="1,2", help="single-process torch threads to try")
+    p.add_argument(
+        "--texture-dir",
+        default=None,
+        help="train run V1's recipe instead of the defaults: the varied world with these photo "
+        "textures, budgets 100 and 240, the coverage and trainee inputs",
+    )
     args = p.parse_args()
     from agent.distributed import train_distributed
     from agent.train import train
@@ -64,6 +71,11 @@ def main() -> None:
         episodes=args.episodes, learning_starts=400, eval_every=0, checkpoint_every=10_000,
         rerun=False, threads=1,
     )  # fmt: skip
+    if args.texture_dir is not None:
+        base = TrainConfig(
+            **{**base.__dict__, "style": "varied", "texture_dir": args.texture_dir,
+               "budgets": (100, 240), "coverage_input": True, "trainee_input": True}
+        )  # fmt: skip
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for threads in (int(t) for t in args.threads.split(",")):
