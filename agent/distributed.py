@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 import ray
 import torch
-from tqdm import tqdm
 
 from agent.checkpoint import weights_copy
 from agent.cluster import connected
@@ -167,13 +166,7 @@ def train_distributed(
         broadcast_at = learner.counters["updates"]
         pending: collections.deque[tuple[Any, int]] = collections.deque()
         next_episode = learner.episode
-        bar = tqdm(
-            total=config.episodes,
-            initial=learner.episode,
-            unit="episode",
-            desc=f"train ({cluster.actors} actors)",
-            disable=not progress,
-        )
+        bar = learner.progress_bar(f"train ({cluster.actors} actors)", progress)
 
         def dispatch(actor: int) -> None:
             """The next round, to ``actor``, with the latest weights."""
@@ -206,10 +199,7 @@ def train_distributed(
                 bar.update(len(played.ids))
                 bar.set_postfix(sps=f"{stats.steps_per_s():.1f}", weights=version)
         except KeyboardInterrupt:
-            log.warning(
-                "interrupted: the checkpoint holds episode %d; resume to redo the rest",
-                learner.snapshot["counters"]["episode"],
-            )
+            learner.interrupted()
         finally:
             path = learner.close()
             bar.close()

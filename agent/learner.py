@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from agent.checkpoint import (
     TRAINING_KEYS,
@@ -248,6 +249,20 @@ class Learner:
             self.averages.snapshot(self.q_net, self.out_dir / "snapshots", done)
         if crossed(config.checkpoint_every, first, done):
             self.checkpoint()
+
+    def progress_bar(self, desc: str, enabled: bool) -> tqdm:
+        """A progress bar over the run's episodes, starting where the run stands."""
+        return tqdm(
+            total=self.config.episodes, initial=self.episode, unit="episode", desc=desc,
+            disable=not enabled,
+        )  # fmt: skip
+
+    def interrupted(self) -> None:
+        """Say where a stopped run stands: what the checkpoint holds, and what resume redoes."""
+        log.warning(
+            "interrupted: the checkpoint holds episode %d; resume to redo the rest",
+            self.snapshot["counters"]["episode"],
+        )
 
     def close(self) -> Path:
         """The final checkpoint (of the last finished round) and the logs closed."""

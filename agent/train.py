@@ -33,11 +33,8 @@ distinct from the test set.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import replace
 from pathlib import Path
-
-from tqdm import tqdm
 
 from agent.config import TrainConfig
 from agent.env import OrbitEnv
@@ -45,8 +42,6 @@ from agent.learner import RESUMABLE_CHANGES, Learner, widened
 from agent.rounds import play_round
 from agent.schedule import epsilon_at
 from agent.training_support import StopRequest, deterministic
-
-log = logging.getLogger(__name__)
 
 
 def fixed_training_space(config: TrainConfig, env: OrbitEnv) -> object | None:
@@ -77,13 +72,7 @@ def train(
         envs = [OrbitEnv(config.env_config()) for _ in range(config.n_envs)]
         fixed_space = fixed_training_space(config, envs[0])
         last = min(config.episodes, stop_after or config.episodes)
-        bar = tqdm(
-            total=config.episodes,
-            initial=learner.episode,
-            unit="episode",
-            desc="train",
-            disable=not progress,
-        )
+        bar = learner.progress_bar("train", progress)
         try:
             while learner.episode < last and not stop.requested:
                 # -- one round: n_envs episodes side by side, updating as steps come ---------
@@ -102,10 +91,7 @@ def train(
                     sps=f"{played.steps / played.elapsed_s:.1f}",
                 )
         except KeyboardInterrupt:
-            log.warning(
-                "interrupted: the checkpoint holds episode %d; resume to redo the rest",
-                learner.snapshot["counters"]["episode"],
-            )
+            learner.interrupted()
         finally:
             path = learner.close()
             bar.close()
