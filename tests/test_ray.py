@@ -135,17 +135,18 @@ def test_distributed_training_learns_and_repeats_itself(tmp_path: Path) -> None:
 def test_a_killed_actor_is_restarted_and_the_run_completes_unchanged(tmp_path: Path) -> None:
     episodes, flags = 8, ["--episodes", "8", *TINY_FLAGS]
     assert main(["train", "--out", str(tmp_path / "a"), *flags, "--ray", "local"]) == 0
+    stale = pids_of("ray::RoundActor")  # a finished cluster's actors may still be exiting
     learner = Learner(tmp_path / "b", *flags)
     try:
         learner.wait_rows(1)
-        before = pids_of("ray::RoundActor")
+        before = pids_of("ray::RoundActor") - stale
         assert len(before) == 2, before
         victim = min(before)
         os.kill(victim, signal.SIGKILL)
         deadline = time.monotonic() + 60
-        while not (pids_of("ray::RoundActor") - before) and time.monotonic() < deadline:
+        while not (pids_of("ray::RoundActor") - before - stale) and time.monotonic() < deadline:
             time.sleep(0.1)  # Ray starts a new actor process in its place
-        assert pids_of("ray::RoundActor") - before, "no actor restarted"
+        assert pids_of("ray::RoundActor") - before - stale, "no actor restarted"
         status, output = learner.finish()
     finally:
         learner.kill_session()
