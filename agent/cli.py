@@ -13,7 +13,7 @@ import importlib.util
 import logging
 from pathlib import Path
 
-from agent.config import ClusterConfig, EvalConfig, TrainConfig
+from agent.config import ClusterConfig, ClusterError, EvalConfig, TrainConfig
 from orbit.cli_args import (
     add_config_flags,
     config_error,
@@ -35,6 +35,13 @@ def add_cluster_arguments(p: argparse.ArgumentParser, names: tuple[str, ...]) ->
     add_config_flags(group, ClusterConfig, ("address", *names), {"actors": positive_int,
                      "jobs_per_actor": positive_int, "weights_every": positive_int},
                      CLUSTER_FLAGS)  # fmt: skip
+
+
+def cluster_failed(exc: ClusterError) -> int:
+    """Report a cluster's failure in one line; the exit status of a run it ended (what the
+    run had written, its checkpoint included, is kept)."""
+    log.error("%s", exc)
+    return 1
 
 
 def cluster_from(
@@ -154,7 +161,11 @@ def run_evaluate(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
         check_scenes(config.scenes, env_config.orbit.n_views, env_config.scene.image_size)
     except RecordingError as exc:
         parser.error(f"--scenes: {exc}")
-    return _report(evaluate(config, cluster=cluster), args.out)
+    try:
+        results = evaluate(config, cluster=cluster)
+    except ClusterError as exc:
+        return cluster_failed(exc)
+    return _report(results, args.out)
 
 
 def _report(results: dict, out: Path) -> int:
@@ -283,6 +294,8 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             path = train_distributed(
                 config, cluster, args.out, resume=args.resume, stop_after=args.stop_after
             )
+    except ClusterError as exc:
+        return cluster_failed(exc)
     except CheckpointError as exc:  # without --resume only --init-from reads a checkpoint
         parser.error(f"{'--resume' if args.resume else '--init-from'}: {exc}")
     print(path)

@@ -319,6 +319,10 @@ class TrainConfig:
         )
 
 
+class ClusterError(RuntimeError):
+    """A Ray cluster could not be had, or failed a run (the message says which)."""
+
+
 @dataclass(frozen=True)
 class ClusterConfig:
     """How ``curiosity train``, ``evaluate`` and ``sweep`` spread over a Ray cluster (the

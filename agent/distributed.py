@@ -203,6 +203,8 @@ def train_distributed(
         finally:
             path = learner.close()
             bar.close()
+            for ref, _ in pending:  # rounds never taken back: not to be retried
+                ray.cancel(ref)
             for a in actors:
                 ray.kill(a)
             stats.write(learner.out_dir / "throughput.json", cluster)

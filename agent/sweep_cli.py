@@ -12,8 +12,14 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from agent.cli import TRAIN_FLAGS, TRAIN_TYPES, add_cluster_arguments, cluster_from
-from agent.config import TrainConfig
+from agent.cli import (
+    TRAIN_FLAGS,
+    TRAIN_TYPES,
+    add_cluster_arguments,
+    cluster_failed,
+    cluster_from,
+)
+from agent.config import ClusterError, TrainConfig
 from orbit.cli_args import TYPES, add_config_flags, config_error, given_values, parse_ints
 
 SWEEP_BASE_FLAGS = tuple(name for name in TRAIN_FLAGS if name != "seed")
@@ -77,6 +83,9 @@ def run_sweep(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         plan_runs(base, config)  # every run's configuration is valid before any trains
     except ValueError as exc:
         parser.error(f"--set: {exc}")
-    rows = sweep(base, config, args.out, cluster)
+    try:
+        rows = sweep(base, config, args.out, cluster)
+    except ClusterError as exc:
+        return cluster_failed(exc)
     print((args.out / "summary.md").read_text(), end="")
     return 0 if rows else 1

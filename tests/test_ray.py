@@ -97,6 +97,15 @@ class Learner:
         self.proc.wait(timeout=30)
 
 
+def test_a_local_cluster_serves_loopback_only() -> None:
+    from agent.cluster import connected
+
+    with connected(LOCAL) as resources:
+        assert resources["CPU"] >= 1
+        assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
+    assert not ray.is_initialized()
+
+
 def test_evaluate_on_ray_writes_the_local_results(tmp_path: Path) -> None:
     flags = ["evaluate", "--strategies", "random,orbit,uncertainty", "--episodes", "2",
              "--budget", "6", "--n-obs", "0-2"]  # fmt: skip
@@ -158,13 +167,21 @@ def test_a_killed_actor_is_restarted_and_the_run_completes_unchanged(tmp_path: P
     assert same_weights(tmp_path / "a" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt")
 
 
-def test_a_killed_learner_resumes_from_its_last_checkpoint(tmp_path: Path) -> None:
+@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
+def test_a_stopped_or_killed_learner_resumes_from_its_last_checkpoint(
+    tmp_path: Path, how: str
+) -> None:
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) stops the run with a
+    checkpoint and exit 0; SIGKILL leaves the last scheduled one. Either way --resume ends it."""
     episodes, out = 8, tmp_path / "run"
     learner = Learner(out, "--episodes", str(episodes), *TINY_FLAGS)
     try:
         learner.wait_rows(3)
+        if how == "SIGINT":
+            os.killpg(learner.proc.pid, signal.SIGINT)
+            assert learner.proc.wait(timeout=60) == 0
     finally:
-        learner.kill_session()  # SIGKILL: no Ctrl-C handler, no final checkpoint
+        learner.kill_session()
     saved = torch.load(out / "checkpoint.pt", weights_only=True)["counters"]["episode"]
     assert 1 <= saved < episodes
     resumed = Learner(out, "--resume")

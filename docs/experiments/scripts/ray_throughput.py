@@ -82,7 +82,7 @@ def main() -> None:
             config = TrainConfig(**{**base.__dict__, "threads": threads})
             out = Path(tmp) / f"single{threads}"
             rows.append(measure(f"one process, {threads} threads", train, config, out))
-        cluster = ClusterConfig(address="local", actors=args.actors)
+        cluster = ClusterConfig(address="auto", actors=args.actors)
         out = Path(tmp) / "ray"
         rows.append(measure(f"Ray, {args.actors} actors", train_distributed, base, cluster, out))
         throughput = json.loads((out / "throughput.json").read_text())
