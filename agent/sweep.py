@@ -81,7 +81,6 @@ def run_one(config: TrainConfig, out_dir: Path) -> dict[str, Any]:
 
     from agent.train import train
 
-    torch.set_num_threads(config.threads)
     start = time.perf_counter()
     resume = (out_dir / "checkpoint.pt").exists()
     path = train(config, out_dir, resume=resume, progress=False)
