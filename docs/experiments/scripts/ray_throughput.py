@@ -58,6 +58,12 @@ def main() -> None:
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--threads", default="1,2", help="single-process torch threads to try")
     p.add_argument(
+        "--learner-threads",
+        type=int,
+        default=TrainConfig().threads,
+        help="torch threads of the Ray run's learner (default: train's own default)",
+    )
+    p.add_argument(
         "--texture-dir",
         default=None,
         help="train run V1's recipe instead of the defaults: the varied world with these photo "
@@ -84,9 +90,11 @@ def main() -> None:
             rows.append(measure(f"one process, {threads} threads", train, config, out))
         cluster = ClusterConfig(address="auto", actors=args.actors)
         out = Path(tmp) / "ray"
-        rows.append(measure(f"Ray, {args.actors} actors", train_distributed, base, cluster, out))
+        learner = TrainConfig(**{**base.__dict__, "threads": args.learner_threads})
+        name = f"Ray, {args.actors} actors"
+        rows.append(measure(name, train_distributed, learner, cluster, out))
         throughput = json.loads((out / "throughput.json").read_text())
-        alone = learner_alone(base, out)
+        alone = learner_alone(learner, out)
     best = max(r["steps_per_s"] for r in rows[:-1])
     print("| mode | env steps | wall s | steps/s (after round 1) | steps/s (whole) | updates/s |")
     print("|---|---|---|---|---|---|")
