@@ -104,9 +104,6 @@ class EpisodeWorker:
     def run(self, strategy: str, item: Any) -> dict[str, Any]:
         return self.runner.run(strategy, item)
 
-    def pid(self) -> int:
-        return os.getpid()
-
 
 def evaluate_on_ray(
     make_runner: Callable[[], Any],

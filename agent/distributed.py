@@ -24,7 +24,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
-import os
 import pickle
 import time
 from collections.abc import Iterator
@@ -38,10 +37,9 @@ import torch
 from agent.checkpoint import weights_copy
 from agent.cluster import connected
 from agent.config import ClusterConfig, TrainConfig
-from agent.dqn import QNetwork
 from agent.env import OrbitEnv
 from agent.learner import Learner
-from agent.rounds import Round, play_round
+from agent.rounds import Round, network_for, play_round, round_ids
 from agent.training_support import StopRequest, deterministic
 from orbit.durable import write_json_atomic
 
@@ -60,18 +58,10 @@ class RoundActor:
         torch.use_deterministic_algorithms(True)
         torch.set_num_threads(1)  # the actors are the parallelism
         self.config = config
-        self.q_net = QNetwork(
-            config.lstm_hidden,
-            time_input=config.time_input,
-            coverage_input=config.coverage_input,
-            trainee_input=config.trainee_input,
-        )
+        self.q_net = network_for(config)
         self.envs = [OrbitEnv(config.env_config()) for _ in range(config.n_envs)]
         self.fixed_space = fixed_training_space(config, self.envs[0])
         self.version = -1
-
-    def pid(self) -> int:
-        return os.getpid()
 
     def play(self, version: int, weights: list[Any], ids: list[int]) -> Round:
         """Play episodes ``ids`` with weights ``version`` (``weights`` holds their ObjectRef,
@@ -173,7 +163,7 @@ def train_distributed(
             nonlocal next_episode
             if next_episode >= last:
                 return
-            ids = list(range(next_episode, min(next_episode + config.n_envs, config.episodes)))
+            ids = round_ids(config, next_episode)
             pending.append((actors[actor].play.remote(version, weights, ids), actor))
             next_episode = ids[-1] + 1
 

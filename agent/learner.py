@@ -31,7 +31,7 @@ from agent.checkpoint import (
 from agent.config import TrainConfig
 from agent.dqn import QNetwork, td_loss
 from agent.replay import SequenceReplay
-from agent.rounds import Round
+from agent.rounds import Round, network_for
 from agent.schedule import crossed, epsilon_at, n_obs_at
 from agent.train_log import TrainLog
 from agent.training_support import (
@@ -104,12 +104,7 @@ class Learner:
             )
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.q_net = QNetwork(
-            config.lstm_hidden,
-            time_input=config.time_input,
-            coverage_input=config.coverage_input,
-            trainee_input=config.trainee_input,
-        )
+        self.q_net = network_for(config)
         self.target = copy.deepcopy(self.q_net)
         self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=config.lr)
         state_size = config.lstm_hidden if config.stored_state else 0

@@ -54,6 +54,23 @@ class Round:
         return sum(len(t) for t in self.transitions)
 
 
+def network_for(config: TrainConfig) -> QNetwork:
+    """A fresh Q-network reading the inputs ``config`` trains with (the learner's, and each
+    actor's copy, which the learner's weights then fill)."""
+    return QNetwork(
+        config.lstm_hidden,
+        time_input=config.time_input,
+        coverage_input=config.coverage_input,
+        trainee_input=config.trainee_input,
+    )
+
+
+def round_ids(config: TrainConfig, first: int) -> list[int]:
+    """The episodes of the round that starts at episode ``first``: ``n_envs`` of them, fewer
+    at the schedule's end."""
+    return list(range(first, min(first + config.n_envs, config.episodes)))
+
+
 def stored_states(
     lstm_state: tuple[torch.Tensor, torch.Tensor] | None, n: int, size: int
 ) -> list[tuple[np.ndarray, np.ndarray] | None]:
@@ -139,4 +156,4 @@ def play_round(
     )
 
 
-__all__ = ["Round", "Transition", "play_round", "stored_states"]
+__all__ = ["Round", "Transition", "network_for", "play_round", "round_ids", "stored_states"]

@@ -39,7 +39,7 @@ from pathlib import Path
 from agent.config import TrainConfig
 from agent.env import OrbitEnv
 from agent.learner import RESUMABLE_CHANGES, Learner, widened
-from agent.rounds import play_round
+from agent.rounds import play_round, round_ids
 from agent.schedule import epsilon_at
 from agent.training_support import StopRequest, deterministic
 
@@ -77,7 +77,7 @@ def train(
             while learner.episode < last and not stop.requested:
                 # -- one round: n_envs episodes side by side, updating as steps come ---------
                 first = learner.episode
-                ids = list(range(first, min(first + config.n_envs, config.episodes)))
+                ids = round_ids(config, first)
                 played = play_round(
                     learner.q_net, envs, config, ids, learner.rng, fixed_space,
                     on_steps=learner.on_steps, stop=lambda: stop.requested,

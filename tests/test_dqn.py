@@ -446,6 +446,25 @@ def test_resume_after_ctrl_c_continues_exactly(
         train(config, tmp_path / "b", progress=False)
 
 
+def test_a_run_killed_between_its_replay_and_its_checkpoint_resumes(tmp_path: Path) -> None:
+    # What a kill in the middle of a checkpoint leaves: the replay the checkpoint on disk
+    # names moved aside, and a newer round's replay already written in its place.
+    config = tiny_config(episodes=3)
+    train(config, tmp_path, progress=False, stop_after=2)
+    replay, previous = tmp_path / "replay.npz", tmp_path / "replay.previous.npz"
+    replay.rename(previous)
+    with np.load(previous) as arrays:
+        newer = {k: arrays[k] for k in arrays.files}
+    newer["token"] = np.array("episode-3-steps-15")
+    np.savez(replay, **newer)
+    resumed = torch.load(train(config, tmp_path, resume=True, progress=False),
+                         weights_only=True)  # fmt: skip
+    assert resumed["counters"]["episode"] == 3
+    assert not previous.exists()
+    with np.load(replay) as arrays:
+        assert str(arrays["token"]) == resumed["replay_token"]
+
+
 @pytest.mark.slow
 def test_a_run_from_before_added_fields_resumes_as_it_was(tmp_path: Path) -> None:
     # A checkpoint written before TrainConfig.stored_state, time_input, decoys and the guided
