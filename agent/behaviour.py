@@ -155,6 +155,7 @@ def scene_loader(config: dict[str, Any]) -> Callable[[dict[str, Any]], Explorati
         decoys=int(config["decoys"]),
         style=config.get("style", "flat"),
         texture_dir=config.get("texture_dir"),
+        props=tuple(config.get("props", (0, 0))),
     )
     cache: dict[Any, ExplorationSpace] = {}
 

@@ -10,6 +10,7 @@ its flags from them (:mod:`orbit.cli_args`) and ``--help`` stays instant.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from agent.policies import BASELINES, make_policy
 from orbit.geometry import OrbitConfig
@@ -76,6 +77,9 @@ class EvalConfig:
     """Inclusive range of obstacles in simulated scenes (paper: 10-15)."""
     decoys: int = 0
     """Decoys (subject look-alikes) in simulated scenes."""
+    props: tuple[int, int] = (0, 0)
+    """Range of props (pybullet's textured models) in simulated scenes, as
+    ``SceneConfig.props``."""
     style: str = "flat"
     """How simulated scenes are photographed, as ``SceneConfig.style`` ("flat" or "varied")."""
     texture_dir: str | None = None
@@ -113,6 +117,7 @@ class EvalConfig:
         assert self.max_steps is not None
         if self.max_steps < self.budget:
             raise ValueError(f"max_steps ({self.max_steps}) must be >= budget ({self.budget})")
+        object.__setattr__(self, "props", tuple(int(v) for v in self.props))
 
     def env_config(self) -> EnvConfig:
         """The environment every episode runs in (raises ValueError on a bad scene range)."""
@@ -120,6 +125,7 @@ class EvalConfig:
         scene = SceneConfig(
             n_obs=tuple(self.n_obs),
             decoys=self.decoys,
+            props=self.props,
             style=self.style,
             texture_dir=self.texture_dir,
         )
@@ -224,6 +230,9 @@ class TrainConfig:
     """How training (and its evaluation) scenes are photographed, as ``SceneConfig.style``."""
     texture_dir: str | None = None
     """Photographs the varied style cuts textures from, as ``SceneConfig.texture_dir``."""
+    props: tuple[int, int] = (0, 0)
+    """Range of props (pybullet's textured models) in training and evaluation scenes, as
+    ``SceneConfig.props``."""
     w_p: float = 0.8
     """Weight of the learning reward against the asking penalty (paper: 0.8)."""
     detector: str = "fast"
@@ -288,7 +297,7 @@ class TrainConfig:
         if self.decoys[0] > self.decoys[1]:
             raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
         for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run
-            SceneConfig(decoys=n, style=self.style, texture_dir=self.texture_dir)
+            SceneConfig(decoys=n, **self.scene_look())
         if any(not 0.0 < d < 1.0 for d in self.averages):
             raise ValueError(f"averages must be decays in (0, 1), got {self.averages}")
         if self.snapshot_every < 0:
@@ -308,10 +317,15 @@ class TrainConfig:
         object.__setattr__(self, "curriculum", tuple(int(v) for v in self.curriculum))
         object.__setattr__(self, "decoys", tuple(int(v) for v in self.decoys))
         object.__setattr__(self, "eval_n_obs", tuple(int(v) for v in self.eval_n_obs))
+        object.__setattr__(self, "props", tuple(int(v) for v in self.props))
+
+    def scene_look(self) -> dict[str, Any]:
+        """The SceneConfig fields every training and evaluation scene of the run shares."""
+        return {"style": self.style, "texture_dir": self.texture_dir, "props": self.props}
 
     def env_config(self) -> EnvConfig:
         return EnvConfig(
-            scene=SceneConfig(style=self.style, texture_dir=self.texture_dir),
+            scene=SceneConfig(**self.scene_look()),
             budget=self.budget,
             max_steps=4 * self.budget,
             w_p=self.w_p,

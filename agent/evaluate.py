@@ -217,6 +217,11 @@ def add_imp_vs_random(strategies: dict[str, dict[str, Any]]) -> None:
         summary["imp_vs_random"] = None if itb is None or not base else float(itb / base)
 
 
+ADDED_SETTINGS: dict[str, Any] = {"props": [0, 0]}
+"""EvalConfig fields added after evaluations were made, with the value those had (as
+``results.json`` spells it): an evaluation made before one was added still merges."""
+
+
 def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
     """One evaluation from ``parts`` (``results.json`` contents) that ran different strategies
     on the same plan, for example a newly trained agent against baselines evaluated before:
@@ -227,7 +232,8 @@ def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
 
     def settings(results: dict[str, Any]) -> dict[str, Any]:
         ignored = ("strategies", "checkpoint", "workers")
-        return {k: v for k, v in results["config"].items() if k not in ignored}
+        config = {**ADDED_SETTINGS, **results["config"]}
+        return {k: v for k, v in config.items() if k not in ignored}
 
     first, strategies, checkpoint = parts[0], {}, parts[0]["config"].get("checkpoint")
     expected = settings(first)

@@ -38,6 +38,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "decoys": (0, 0),
     "averages": (),
     "snapshot_every": 0,
+    "props": (0, 0),
 }
 """TrainConfig fields added (or whose default changed) after runs were made, with the value
 those runs had: a stored configuration without one resumes with this value, not with
@@ -214,6 +215,7 @@ class Evaluator:
             n_obs=config.eval_n_obs,
             style=config.style,
             texture_dir=config.texture_dir,
+            props=config.props,
             detector=config.detector,
         )
         env_config = replace(self.eval_config.env_config(), w_p=config.w_p)

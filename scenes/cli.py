@@ -21,7 +21,7 @@ from orbit.cli_args import (
 )
 from scenes.bench import BenchConfig
 from scenes.style import STYLES
-from scenes.world import SUBJECTS
+from scenes.world import SUBJECT_KINDS
 
 log = logging.getLogger(__name__)
 
@@ -40,13 +40,23 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
         help="number of obstacles, or an inclusive range to draw from (default 10-15)",
     )
     p.add_argument(
-        "--subject", choices=SUBJECTS, default=None, help="subject kind (default: drawn)"
+        "--subject",
+        choices=SUBJECT_KINDS,
+        default=None,
+        help="subject kind (default: drawn from the paper's six)",
     )
     p.add_argument(
         "--decoys",
         type=non_negative_int,
         default=0,
         help="objects of the subject's kind in other colours",
+    )
+    p.add_argument(
+        "--props",
+        type=parse_range,
+        default=(0, 0),
+        metavar="N|A-B",
+        help="pybullet's textured models (duck, teddy, r2d2, ...) placed among the obstacles",
     )
     p.add_argument("--size", type=non_negative_int, default=128, help="view side in pixels")
     p.add_argument(
@@ -75,6 +85,7 @@ def run_scene(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             subject=args.subject,
             n_obs=args.n_obs,
             decoys=args.decoys,
+            props=args.props,
             image_size=args.size,
             style=args.style,
             texture_dir=args.texture_dir,

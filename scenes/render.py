@@ -15,8 +15,9 @@ import os
 
 import numpy as np
 
+from scenes.meshes import MESHES, data_path
 from scenes.style import Look, Texture, develop, texture_file
-from scenes.world import Part, Scene, SceneObject
+from scenes.world import NATURAL, Part, Scene, SceneObject
 
 
 @contextlib.contextmanager
@@ -89,8 +90,31 @@ class Renderer:
             return pb.createVisualShape(geom, radius=part.size[0], length=part.size[1], **kwargs)
         raise ValueError(f"unknown part shape {part.shape!r}")
 
+    def _add_mesh(self, obj: SceneObject) -> int:
+        """A pybullet_data model (``scenes.meshes``) as one body, at its part's scale and
+        offset, tinted by the part's colour unless that is NATURAL."""
+        part, cid = obj.parts[0], self._client
+        yaw = _quat((0.0, 0.0, obj.yaw))
+        offset, _ = pb.multiplyTransforms((0, 0, 0), yaw, part.offset, (0, 0, 0, 1))
+        _, orientation = pb.multiplyTransforms((0, 0, 0), yaw, (0, 0, 0), _quat(part.euler))
+        with _quiet_c_output():  # the URDF importer prints warnings about inertia
+            uid = pb.loadURDF(
+                f"{data_path()}/{MESHES[part.mesh].urdf}",
+                basePosition=(obj.x + offset[0], obj.y + offset[1], offset[2]),
+                baseOrientation=orientation,
+                globalScaling=part.size[0],
+                useFixedBase=True,
+                physicsClientId=cid,
+            )
+        if part.colour != NATURAL:
+            for link in range(-1, pb.getNumJoints(uid, physicsClientId=cid)):
+                pb.changeVisualShape(uid, link, rgbaColor=[*part.colour, 1], physicsClientId=cid)
+        return uid
+
     def _add(self, obj: SceneObject) -> int:
         """One multibody per object, so that the segmentation mask names objects, not parts."""
+        if obj.parts[0].shape == "mesh":
+            return self._add_mesh(obj)
         n = len(obj.parts) - 1
         return pb.createMultiBody(
             baseMass=0.0,
@@ -136,7 +160,10 @@ class Renderer:
         for index, obj in enumerate(objects):
             uid = self._add(obj)
             self._uids[uid] = index
-            if look is not None and look.objects[index] is not None:
+            # Models keep their own textures; props come after the objects the look drew for.
+            if look is None or obj.parts[0].shape == "mesh" or index >= len(look.objects):
+                continue
+            if look.objects[index] is not None:
                 textured.append((uid, len(obj.parts) - 1, look.objects[index]))
         for uid, links, texture in textured:
             tid = pb.loadTexture(texture_file(texture), physicsClientId=cid)

@@ -60,9 +60,24 @@ def camera_pose(scene: Scene, config: SceneConfig, view: int) -> tuple[np.ndarra
     return scene_orbit(scene, config).camera_position(view, centre), centre
 
 
-def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
-    """Render all views of the scene drawn from ``seed``."""
-    scene = generate_scene(config, seed)
+def on_orbit(scene: Scene, orbit: OrbitConfig) -> Scene:
+    """The scene as a camera flown on ``orbit`` sees it (a live vehicle's, whose pose and lens
+    are its own): a varied look keeps its textures, light, haze and sensor, and takes the
+    orbit's elevation, standoff and field of view instead of the ones it drew."""
+    if scene.look is None:
+        return scene
+    look = dataclasses.replace(
+        scene.look,
+        elevation_deg=orbit.elevation_deg,
+        distance_m=orbit.distance_m,
+        fov_deg=orbit.fov_deg,
+    )
+    return dataclasses.replace(scene, look=look)
+
+
+def render_orbit(config: SceneConfig, seed: int, scene: Scene | None = None) -> RenderedOrbit:
+    """Render all views of the scene drawn from ``seed`` (or of ``scene``, drawn from it)."""
+    scene = generate_scene(config, seed) if scene is None else scene
     full, alone = _renderers()
     full.load(scene)
     alone.load(scene, subject_only=True)
@@ -99,6 +114,6 @@ def render_orbit(config: SceneConfig, seed: int) -> RenderedOrbit:
     return RenderedOrbit(space, scene, object_boxes)
 
 
-def render_space(config: SceneConfig, seed: int) -> ExplorationSpace:
-    """The exploration space of the scene drawn from ``seed``."""
-    return render_orbit(config, seed).space
+def render_space(config: SceneConfig, seed: int, scene: Scene | None = None) -> ExplorationSpace:
+    """The exploration space of the scene drawn from ``seed`` (or of ``scene``)."""
+    return render_orbit(config, seed, scene).space

@@ -1,11 +1,13 @@
 """Procedural orbit scenes, as the paper generates them, described as plain data.
 
-A scene is one subject (house, plane, cube, capsule, car or sphere) at the origin, ``n_obs``
-obstacles of eight types placed in an annulus around it, optional decoys (objects of the
-subject's kind in other colours), a ground colour and an orbit centre perturbed from the subject
-by up to 5 m, as a GPS error would. Every random value is drawn here, from one generator, before
-anything is built, so that the full render and the subject-only render (for the visible
-fraction) see exactly the same scene, and the same seed always gives the same scene.
+A scene is one subject (house, plane, cube, capsule, car or sphere, or on request one of
+pybullet's textured models) at the origin, ``n_obs`` obstacles of eight types placed in an
+annulus around it, optional decoys (objects of the subject's kind in other colours), optional
+props (pybullet's textured models, ``scenes/meshes.py``), a ground colour and an orbit centre
+perturbed from the subject by up to 5 m, as a GPS error would. Every random value is drawn
+here, from the seed's streams, before anything is built, so that the full render and the
+subject-only render (for the visible fraction) see exactly the same scene, and the same seed
+always gives the same scene.
 """
 
 from __future__ import annotations
@@ -16,12 +18,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orbit.geometry import OrbitConfig
+from scenes.meshes import MESH_KINDS, MESHES, draw_size, footprint_m, mesh_offset, mesh_scale
 from scenes.style import STYLES, Look, draw_look, photo_files
 
 SUBJECTS = ("house", "plane", "cube", "capsule", "car", "sphere")
+SUBJECT_KINDS = (*SUBJECTS, *MESH_KINDS)
+"""Every kind a scene may be asked for; a scene draws its subject from SUBJECTS only."""
 OBSTACLES = ("building", "tower", "wall", "silo", "pole", "tree", "rock", "billboard")
+PROP_SIZE_M = (1.5, 8.0)
+"""Range of a prop's largest side, drawn log-uniform."""
+NATURAL = (1.0, 1.0, 1.0)
+"""A mesh's colour that keeps its own colours and texture (any other tints it)."""
 
-Shape = str  # "box" | "sphere" | "cylinder" | "capsule"
+Shape = str  # "box" | "sphere" | "cylinder" | "capsule" | "mesh"
 
 
 @dataclass(frozen=True)
@@ -30,12 +39,16 @@ class Part:
 
     shape: Shape
     size: tuple[float, ...]
-    """box: half extents (x, y, z); sphere: (radius,); cylinder/capsule: (radius, length)."""
+    """box: half extents (x, y, z); sphere: (radius,); cylinder/capsule: (radius, length);
+    mesh: (scale,)."""
     offset: tuple[float, float, float]
     colour: tuple[float, float, float]
     """RGB in [0, 1]."""
     euler: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Roll, pitch, yaw of the part in the object's frame, radians (cylinders lie along z)."""
+    mesh: str = ""
+    """For shape "mesh": the model's kind in ``scenes.meshes.MESHES`` (a mesh object is that
+    one part)."""
 
 
 @dataclass(frozen=True)
@@ -44,7 +57,7 @@ class SceneObject:
 
     kind: str
     role: str
-    """"subject", "decoy" or "obstacle"."""
+    """"subject", "decoy", "obstacle" or "prop"."""
     x: float
     y: float
     yaw: float
@@ -60,11 +73,16 @@ class SceneConfig:
     orbit: OrbitConfig = field(default_factory=OrbitConfig)
     """Geometry of the orbit the views are taken from."""
     subject: str | None = None
-    """One of SUBJECTS, or None to draw one uniformly per scene."""
+    """One of SUBJECT_KINDS (the paper's six, or a pybullet model), or None to draw one of
+    SUBJECTS uniformly per scene."""
     n_obs: tuple[int, int] = (10, 15)
     """Inclusive range of the number of obstacles (paper: 10-15 to evaluate, 10->20 to train)."""
     decoys: int = 0
     """Objects of the subject's kind in other colours (false-positive bait, as in the field)."""
+    props: tuple[int, int] = (0, 0)
+    """Inclusive range of the number of props: pybullet's textured models (``scenes/meshes.py``:
+    duck, teddy, r2d2, racecar, husky, soccer ball, table, a1) placed among the obstacles,
+    1.5-8 m across. Drawn from their own stream: (0, 0) leaves every scene as it was."""
     annulus_m: tuple[float, float] = (10.0, 35.0)
     """Inner and outer radius of the region obstacles and decoys are placed in."""
     centre_jitter_m: float = 5.0
@@ -85,13 +103,18 @@ class SceneConfig:
     ``../shared/data/coco128``); None: procedural textures only."""
 
     def __post_init__(self) -> None:
-        if self.subject is not None and self.subject not in SUBJECTS:
-            raise ValueError(f"subject must be one of {SUBJECTS} or None, got {self.subject!r}")
+        if self.subject is not None and self.subject not in SUBJECT_KINDS:
+            raise ValueError(
+                f"subject must be one of {SUBJECT_KINDS} or None, got {self.subject!r}"
+            )
         lo, hi = self.n_obs
         if not 0 <= lo <= hi <= 60:
             raise ValueError(f"n_obs must be a range 0 <= lo <= hi <= 60, got {self.n_obs}")
         if self.decoys < 0 or self.decoys > 10:
             raise ValueError(f"decoys must be in [0, 10], got {self.decoys}")
+        lo, hi = self.props
+        if not 0 <= lo <= hi <= 20:
+            raise ValueError(f"props must be a range 0 <= lo <= hi <= 20, got {self.props}")
         inner, outer = self.annulus_m
         if not 0.0 < inner < outer < self.orbit.radius_m:
             raise ValueError(
@@ -138,6 +161,7 @@ class Scene:
             "n_obs": sum(o.role == "obstacle" for o in self.others),
             "decoys": sum(o.role == "decoy" for o in self.others),
             "obstacles": [o.kind for o in self.others if o.role == "obstacle"],
+            "props": [o.kind for o in self.others if o.role == "prop"],
             "orbit_centre_m": [round(c, 3) for c in self.centre],
             **(self.look.metadata() if self.look is not None else {}),
         }
@@ -154,9 +178,18 @@ def _shade(c: tuple[float, float, float], k: float) -> tuple[float, float, float
 _LYING = (0.0, math.pi / 2, 0.0)  # a cylinder or capsule turned from z onto x
 
 
+def mesh_part(kind: str, size_m: float, colour: tuple[float, float, float]) -> Part:
+    """The one part of a mesh object: model ``kind``, ``size_m`` along its largest side,
+    standing on the ground at the object's position, tinted by ``colour`` unless NATURAL."""
+    scale = mesh_scale(kind, size_m)
+    return Part("mesh", (scale,), mesh_offset(kind, scale), colour, MESHES[kind].euler, kind)
+
+
 def subject_parts(kind: str, rng: np.random.Generator, c: tuple[float, float, float]) -> list[Part]:
     """Primitives of a subject of ``kind``, about 4-12 m across, coloured around ``c``."""
     s = float(rng.uniform(0.85, 1.15))
+    if kind in MESHES:
+        return [mesh_part(kind, 8.0 * s, c)]
     if kind == "house":
         w, d, h = 5.0 * s, 4.0 * s, 3.0 * s
         roof = 0.75 * d
@@ -205,7 +238,7 @@ def subject_parts(kind: str, rng: np.random.Generator, c: tuple[float, float, fl
     if kind == "sphere":
         r = 3.2 * s
         return [Part("sphere", (r,), (0, 0, r), c)]
-    raise ValueError(f"unknown subject kind {kind!r}; choose from {SUBJECTS}")
+    raise ValueError(f"unknown subject kind {kind!r}; choose from {SUBJECT_KINDS}")
 
 
 def obstacle_parts(
@@ -276,8 +309,11 @@ def _place(
 
 def generate_scene(config: SceneConfig, seed: int) -> Scene:
     """Draw one scene; the same ``config`` and ``seed`` always give the same scene."""
-    # Separate streams, so adding decoys leaves the rest of the scene exactly as it was.
-    rng, decoy_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    # Separate streams, so adding decoys or props leaves the rest of the scene exactly as it
+    # was (the third child seeds the varied look, scenes/style.py).
+    rng, decoy_rng, _, prop_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
+    )
     kind = config.subject if config.subject is not None else SUBJECTS[rng.integers(len(SUBJECTS))]
     colour = _colour(rng)
     subject = SceneObject(
@@ -286,7 +322,7 @@ def generate_scene(config: SceneConfig, seed: int) -> Scene:
         0.0,
         0.0,
         float(rng.uniform(0, 2 * math.pi)),
-        tuple(subject_parts(kind, rng, colour)),
+        tuple(subject_parts(kind, rng, NATURAL if kind in MESHES else colour)),
         7.0,
     )
     n_obs = int(rng.integers(config.n_obs[0], config.n_obs[1] + 1))
@@ -326,5 +362,12 @@ def generate_scene(config: SceneConfig, seed: int) -> Scene:
     look = None
     if config.style == "varied":
         photos = photo_files(config.texture_dir) if config.texture_dir else ()
-        look = draw_look(seed, 1 + len(others), photos)
+        look = draw_look(seed, 1 + len(others), photos)  # props keep their own textures
+    for _ in range(int(prop_rng.integers(config.props[0], config.props[1] + 1))):
+        prop = MESH_KINDS[int(prop_rng.integers(len(MESH_KINDS)))]
+        part = mesh_part(prop, draw_size(prop_rng, *PROP_SIZE_M), NATURAL)
+        radius = footprint_m(prop, part.size[0])
+        x, y = _place(prop_rng, radius, config.annulus_m, others)
+        yaw = float(prop_rng.uniform(0, 2 * math.pi))
+        others.append(SceneObject(prop, "prop", x, y, yaw, (part,), radius))
     return Scene(seed, subject, tuple(others), ground, centre, light, look)  # type: ignore[arg-type]

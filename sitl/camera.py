@@ -201,7 +201,14 @@ class SimCamera:
         eye, direction, _ = pose_to_view(self._pose_source(), self.config)
         target, fov, size = eye + 100.0 * direction, self.config.fov_deg, self.config.size
         image, boxes, fraction = shoot(
-            self._full, self._alone, eye, target, fov, size, len(self.scene.objects)
+            self._full,
+            self._alone,
+            eye,
+            target,
+            fov,
+            size,
+            len(self.scene.objects),
+            frame=self._next_id,  # a varied look's sensor noise differs frame to frame
         )
         raw = _box(boxes[0])
         box = subject_box(boxes, fraction, self.config.hidden_threshold, self.config.min_box_px)

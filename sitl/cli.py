@@ -6,7 +6,8 @@ import argparse
 import logging
 from pathlib import Path
 
-from orbit.cli_args import non_negative_int, positive_int
+from orbit.cli_args import non_negative_int, parse_range, positive_int
+from scenes.style import STYLES
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +58,23 @@ def add_sitl_arguments(p: argparse.ArgumentParser) -> None:
         help="with --px4: the MAVSDK URL the runner flies the autopilot on",
     )
     p.add_argument(
+        "--style",
+        choices=STYLES,
+        default="flat",
+        help="how the world is photographed: flat colours, or varied textures, light, haze and "
+        "sensor (the camera keeps the vehicle's pose and lens)",
+    )
+    p.add_argument(
+        "--texture-dir", default=None, metavar="DIR", help="with --style varied: photographs"
+    )
+    p.add_argument(
+        "--props",
+        type=parse_range,
+        default=(0, 0),
+        metavar="N|A-B",
+        help="pybullet's textured models (duck, teddy, r2d2, ...) placed among the obstacles",
+    )
+    p.add_argument(
         "--fixed-camera-pitch",
         type=float,
         default=None,
@@ -72,25 +90,31 @@ def run_sitl(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error("--clock-rate must be > 0")
     if args.camera_size is not None and not 16 <= args.camera_size <= 1024:
         parser.error(f"--camera-size must be in [16, 1024] px, got {args.camera_size}")
-    return serve(
-        SitlConfig(
-            seed=args.seed,
-            subject_lat=args.subject_lat,
-            subject_lon=args.subject_lon,
-            subject_alt_amsl=args.subject_alt,
-            gcs_port=args.gcs_port,
-            camera_port=args.camera_port,
-            **({} if args.camera_size is None else {"camera_size": args.camera_size}),
-            mqtt_host=args.mqtt_host,
-            mqtt_port=args.mqtt_port,
-            mission_id=args.mission_id,
-            operator_latency_s=args.operator_latency,
-            operator_silent=args.operator_silent,
-            operator_hostile=tuple(v for v in args.operator_hostile.split(",") if v),
-            clock_rate=args.clock_rate,
-            space_out=args.space_out,
-            fixed_camera_pitch_deg=args.fixed_camera_pitch,
-            px4=args.px4,
-            px4_api=args.px4_api,
-        )
+    config = SitlConfig(
+        seed=args.seed,
+        subject_lat=args.subject_lat,
+        subject_lon=args.subject_lon,
+        subject_alt_amsl=args.subject_alt,
+        gcs_port=args.gcs_port,
+        camera_port=args.camera_port,
+        **({} if args.camera_size is None else {"camera_size": args.camera_size}),
+        mqtt_host=args.mqtt_host,
+        mqtt_port=args.mqtt_port,
+        mission_id=args.mission_id,
+        operator_latency_s=args.operator_latency,
+        operator_silent=args.operator_silent,
+        operator_hostile=tuple(v for v in args.operator_hostile.split(",") if v),
+        clock_rate=args.clock_rate,
+        space_out=args.space_out,
+        fixed_camera_pitch_deg=args.fixed_camera_pitch,
+        px4=args.px4,
+        px4_api=args.px4_api,
+        style=args.style,
+        texture_dir=args.texture_dir,
+        props=args.props,
     )
+    try:
+        config.scene_config()
+    except ValueError as exc:
+        parser.error(str(exc))
+    return serve(config)

@@ -23,7 +23,7 @@ import os
 import signal
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ import pymap3d
 
 from orbit.geometry import OrbitConfig
 from orbit.protocol import PASSWORD_ENV, SECRET_ENV, USER_ENV
+from scenes.scene import on_orbit, render_space
 from scenes.world import SceneConfig, generate_scene
 from sitl.camera import NATIVE_SIZE, SimCamera, SimCameraConfig
 from sitl.mavlink_vehicle import MavlinkVehicle
@@ -86,6 +87,23 @@ class SitlConfig:
     """The MAVSDK URL a runner flies that autopilot on (reported as ``mavlink``)."""
     px4_timeout_s: float = 60.0
     """How long to wait for the autopilot's home position."""
+    style: str = "flat"
+    """How the world is photographed, as ``SceneConfig.style``. With "varied" the camera keeps
+    the vehicle's pose and its own lens; the look brings textures, light, haze, blur, noise
+    and JPEG (``scenes.scene.on_orbit``)."""
+    texture_dir: str | None = None
+    """With the varied style, photographs to cut textures from, as ``SceneConfig.texture_dir``."""
+    props: tuple[int, int] = (0, 0)
+    """Range of props (pybullet's textured models), as ``SceneConfig.props``."""
+
+    def scene_config(self) -> SceneConfig:
+        """The world's SceneConfig (ValueError, naming the field, if it refuses these)."""
+        return SceneConfig(
+            image_size=self.camera_size,
+            style=self.style,
+            texture_dir=self.texture_dir,
+            props=self.props,
+        )
 
 
 def home_position(config: SitlConfig) -> tuple[float, float, float]:
@@ -107,8 +125,8 @@ class SitlService:
 
     def __init__(self, config: SitlConfig) -> None:
         self.config = config
-        self.scene_config = SceneConfig(image_size=config.camera_size)
-        self.scene = generate_scene(self.scene_config, config.seed)
+        self.scene_config = config.scene_config()
+        self.scene = on_orbit(generate_scene(self.scene_config, config.seed), OrbitConfig())
         self.vehicle: MavlinkVehicle | None = None
         self.autopilot: AutopilotPoseSource | None = None
         pose_source: Callable[[], Any]
@@ -152,10 +170,8 @@ class SitlService:
         if self.config.space_out is None:
             return None
         from orbit.coco import write_space
-        from scenes.scene import render_space
 
-        orbit = OrbitConfig()
-        space = render_space(replace(self.scene_config, orbit=orbit), self.config.seed)
+        space = render_space(self.scene_config, self.config.seed, self.scene)
         write_space(space, self.config.space_out)
         return self.config.space_out
 

@@ -7,6 +7,8 @@ MjpegCamera exactly as it would a real camera. Every await is bounded by a timeo
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 import time
 import urllib.request
 from collections.abc import Iterator
@@ -20,8 +22,8 @@ import pytest
 
 from flight.broker import free_port
 from flight.camera import CameraTimeout, Frame, MjpegCamera, OpenCVCamera
-from scenes.scene import RenderedOrbit
-from scenes.world import SceneConfig
+from scenes.scene import RenderedOrbit, on_orbit, render_space
+from scenes.world import SceneConfig, generate_scene
 from sitl.camera import SimCamera, SimCameraConfig, camera_up, pose_to_view, view_direction
 from tests.support.aio import run
 from tests.support.data import solid_jpeg
@@ -118,6 +120,37 @@ def test_stream_frames_fresh_and_truth(sim: tuple, orbit: RenderedOrbit) -> None
     truth = camera.truth(last.frame_id)
     assert truth == pytest.approx(tuple(orbit.space.boxes[3]), abs=1.0)
     assert camera.truth(10**9) is None
+
+
+def test_a_varied_world_is_seen_on_the_flown_orbit_with_fresh_sensor_noise() -> None:
+    """``curiosity sitl --style varied``: the look's textures and sensor, the vehicle's own
+    pose and lens. The space the simulator writes for AP (on_orbit) must box the subject where
+    the live camera sees it, though the look drew another elevation, standoff and lens."""
+    config = SceneConfig(centre_jitter_m=0.0, n_obs=(6, 6), style="varied", props=(2, 2))
+    drawn = generate_scene(config, SEED)
+    assert drawn.look is not None and abs(drawn.look.elevation_deg - 30.0) > 1.0
+    scene = on_orbit(drawn, config.orbit)
+    space = render_space(config, SEED, scene)
+    assert space.metadata["orbit"]["elevation_deg"] == config.orbit.elevation_deg
+    holder = {"pose": orbit_pose(4, scene.centre)}
+    camera = SimCamera(scene, SimCameraConfig(*ORIGIN, size=128), lambda: holder["pose"])
+    try:
+        first, second = camera.render_once(), camera.render_once()
+        assert camera.truth(first.frame_id) == pytest.approx(tuple(space.boxes[4]), abs=1.0)
+        # The same pose, the next frame: the noise is drawn again (a still picture is not).
+        assert scene.look.noise == 0 or not np.array_equal(first.image, second.image)
+        assert np.abs(first.image.astype(int) - space.views[4].astype(int)).mean() < 10.0
+    finally:
+        camera.close()
+
+
+def test_sitl_refuses_a_bad_world_in_one_line(tmp_path: Path) -> None:
+    run = subprocess.run(
+        [sys.executable, "-m", "curiosity_cli", "sitl", "--texture-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert run.returncode == 2 and "texture_dir" in run.stderr
+    assert "Traceback" not in run.stderr
 
 
 def test_frame_jpg_endpoint(sim: tuple) -> None:

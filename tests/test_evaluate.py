@@ -273,6 +273,21 @@ def test_merged_evaluations_equal_one_run_of_all_their_strategies(
         assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_an_evaluation_made_before_props_existed_still_merges() -> None:
+    """Baselines evaluated once are merged with agents evaluated later; a setting added in
+    between takes the value the older evaluation had, and only a real difference refuses."""
+    from agent.evaluate import merge_results
+
+    def part(name: str, **config: object) -> dict:
+        summary = {"itb": 0.1}
+        return {"config": {"budget": 100, **config}, "plan": [1], "strategies": {name: summary}}
+
+    old, new = part("orbit"), part("agent", props=[0, 0])
+    assert set(merge_results([old, new])["strategies"]) == {"orbit", "agent"}
+    with pytest.raises(ValueError, match="props"):
+        merge_results([old, part("agent", props=[1, 3])])
+
+
 def test_default_strategies_are_the_baselines() -> None:
     """Options not given take EvalConfig's defaults (the paper's baselines, T = 100)."""
     from agent.cli import EVAL_FLAGS
