@@ -51,6 +51,21 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
         default=0,
         help="objects of the subject's kind in other colours",
     )
+    p.add_argument("--size", type=non_negative_int, default=128, help="view side in pixels")
+    add_look_arguments(p, "flat colours (the paper's) or varied textures, light, camera and noise")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+
+
+def add_look_arguments(p: argparse.ArgumentParser, style_help: str) -> None:
+    """--style, --texture-dir and --props: SceneConfig's look of the world, for ``curiosity
+    scene`` and ``curiosity sitl``."""
+    p.add_argument("--style", choices=STYLES, default="flat", help=style_help)
+    p.add_argument(
+        "--texture-dir",
+        default=None,
+        metavar="DIR",
+        help="with --style varied: photographs to cut textures from",
+    )
     p.add_argument(
         "--props",
         type=parse_range,
@@ -58,20 +73,6 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N|A-B",
         help="pybullet's textured models (duck, teddy, r2d2, ...) placed among the obstacles",
     )
-    p.add_argument("--size", type=non_negative_int, default=128, help="view side in pixels")
-    p.add_argument(
-        "--style",
-        choices=STYLES,
-        default="flat",
-        help="flat colours (the paper's) or varied textures, light, camera and noise",
-    )
-    p.add_argument(
-        "--texture-dir",
-        default=None,
-        metavar="DIR",
-        help="with --style varied: photographs to cut textures from",
-    )
-    p.add_argument("--out", type=Path, required=True, help="output directory")
 
 
 def run_scene(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

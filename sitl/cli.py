@@ -6,8 +6,8 @@ import argparse
 import logging
 from pathlib import Path
 
-from orbit.cli_args import non_negative_int, parse_range, positive_int
-from scenes.style import STYLES
+from orbit.cli_args import non_negative_int, positive_int
+from scenes.cli import add_look_arguments
 
 log = logging.getLogger(__name__)
 
@@ -57,22 +57,10 @@ def add_sitl_arguments(p: argparse.ArgumentParser) -> None:
         metavar="URL",
         help="with --px4: the MAVSDK URL the runner flies the autopilot on",
     )
-    p.add_argument(
-        "--style",
-        choices=STYLES,
-        default="flat",
-        help="how the world is photographed: flat colours, or varied textures, light, haze and "
+    add_look_arguments(
+        p,
+        "how the world is photographed: flat colours, or varied textures, light, haze and "
         "sensor (the camera keeps the vehicle's pose and lens)",
-    )
-    p.add_argument(
-        "--texture-dir", default=None, metavar="DIR", help="with --style varied: photographs"
-    )
-    p.add_argument(
-        "--props",
-        type=parse_range,
-        default=(0, 0),
-        metavar="N|A-B",
-        help="pybullet's textured models (duck, teddy, r2d2, ...) placed among the obstacles",
     )
     p.add_argument(
         "--fixed-camera-pitch",
