@@ -36,7 +36,7 @@ import numpy as np
 
 from orbit.jpeg import encode_jpeg
 
-STYLES = ("flat", "varied")
+STYLES = ("flat", "varied", "mixed")
 TEXTURE_KINDS = ("noise", "stripes", "bricks", "checks")
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 

@@ -95,9 +95,10 @@ class SceneConfig:
     """A visible subject smaller than this (either side, pixels) has no ground-truth box."""
     style: str = "flat"
     """How scenes are photographed (``scenes/style.py``): "flat" (the paper's flat colours,
-    white light, the orbit's own camera; every table before issue 24) or "varied" (textures,
+    white light, the orbit's own camera; every table before issue 24), "varied" (textures,
     light, sky, haze, camera elevation, standoff and field of view, blur, noise and JPEG drawn
-    per scene)."""
+    per scene) or "mixed" (each scene flat or varied, even odds, drawn from its seed: a policy
+    trained on it keeps seeing the world it was first trained on)."""
     texture_dir: str | None = None
     """With the varied style, a directory of photographs to cut textures from (for example
     ``../shared/data/coco128``); None: procedural textures only."""
@@ -130,8 +131,8 @@ class SceneConfig:
         if self.style not in STYLES:
             raise ValueError(f"style must be one of {STYLES}, got {self.style!r}")
         if self.texture_dir is not None:
-            if self.style != "varied":
-                raise ValueError("texture_dir needs style 'varied'")
+            if self.style == "flat":
+                raise ValueError("texture_dir needs style 'varied' or 'mixed'")
             photo_files(self.texture_dir)  # names the directory if it holds no photographs
 
 
@@ -311,8 +312,8 @@ def generate_scene(config: SceneConfig, seed: int) -> Scene:
     """Draw one scene; the same ``config`` and ``seed`` always give the same scene."""
     # Separate streams, so adding decoys or props leaves the rest of the scene exactly as it
     # was (the third child seeds the varied look, scenes/style.py).
-    rng, decoy_rng, _, prop_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
+    rng, decoy_rng, _, prop_rng, style_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)
     )
     kind = config.subject if config.subject is not None else SUBJECTS[rng.integers(len(SUBJECTS))]
     colour = _colour(rng)
@@ -360,7 +361,8 @@ def generate_scene(config: SceneConfig, seed: int) -> Scene:
     light = (math.cos(elev) * math.cos(azim), math.cos(elev) * math.sin(azim), math.sin(elev))
     ground = tuple(float(c) for c in rng.uniform(0.15, 0.75, size=3))
     look = None
-    if config.style == "varied":
+    varied = config.style == "varied" or (config.style == "mixed" and style_rng.uniform() < 0.5)
+    if varied:
         photos = photo_files(config.texture_dir) if config.texture_dir else ()
         look = draw_look(seed, 1 + len(others), photos)  # props keep their own textures
     for _ in range(int(prop_rng.integers(config.props[0], config.props[1] + 1))):

@@ -99,3 +99,17 @@ def test_a_flat_render_after_a_varied_one_is_the_same_as_before_it() -> None:
     before = render_space(SceneConfig(), 0).views
     render_space(SceneConfig(style="varied"), 3)
     assert np.array_equal(render_space(SceneConfig(), 0).views, before)
+
+
+def test_a_mixed_world_is_the_flat_or_the_varied_scene_of_each_seed() -> None:
+    """``style mixed``: each scene is exactly one of the two, both occur, and a seed always
+    picks the same one."""
+    picked = []
+    for seed in range(12):
+        mixed = generate_scene(SceneConfig(style="mixed"), seed)
+        flat, varied = (generate_scene(SceneConfig(style=s), seed) for s in ("flat", "varied"))
+        assert mixed in (flat, varied) and generate_scene(SceneConfig(style="mixed"), seed) == mixed
+        picked.append(mixed == varied)
+    assert 0 < sum(picked) < len(picked)
+    with pytest.raises(ValueError, match="texture_dir"):
+        SceneConfig(style="flat", texture_dir=str(COCO))
