@@ -81,7 +81,7 @@ class EvalConfig:
     """Range of props (pybullet's textured models) in simulated scenes, as
     ``SceneConfig.props``."""
     style: str = "flat"
-    """How simulated scenes are photographed, as ``SceneConfig.style`` ("flat" or "varied")."""
+    """How simulated scenes are photographed, as ``SceneConfig.style`` (flat, varied, mixed)."""
     texture_dir: str | None = None
     """Photographs the varied style cuts textures from, as ``SceneConfig.texture_dir``."""
     detector: str = "fast"

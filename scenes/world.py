@@ -100,8 +100,8 @@ class SceneConfig:
     per scene) or "mixed" (each scene flat or varied, even odds, drawn from its seed: a policy
     trained on it keeps seeing the world it was first trained on)."""
     texture_dir: str | None = None
-    """With the varied style, a directory of photographs to cut textures from (for example
-    ``../shared/data/coco128``); None: procedural textures only."""
+    """With the varied (or mixed) style, a directory of photographs to cut textures from (for
+    example ``../shared/data/coco128``); None: procedural textures only."""
 
     def __post_init__(self) -> None:
         if self.subject is not None and self.subject not in SUBJECT_KINDS:
