@@ -160,8 +160,9 @@ class Renderer:
         for index, obj in enumerate(objects):
             uid = self._add(obj)
             self._uids[uid] = index
-            # Models keep their own textures; props come after the objects the look drew for.
-            if look is None or obj.parts[0].shape == "mesh" or index >= len(look.objects):
+            # Models (props, and a model subject) keep their own textures; the look drew one
+            # texture or None for every other object.
+            if look is None or obj.parts[0].shape == "mesh":
                 continue
             if look.objects[index] is not None:
                 textured.append((uid, len(obj.parts) - 1, look.objects[index]))

@@ -92,7 +92,7 @@ class SitlConfig:
     the vehicle's pose and its own lens; the look brings textures, light, haze, blur, noise
     and JPEG (``scenes.scene.on_orbit``)."""
     texture_dir: str | None = None
-    """With the varied style, photographs to cut textures from, as ``SceneConfig.texture_dir``."""
+    """With the varied or mixed style, photographs to cut textures from (SceneConfig's)."""
     props: tuple[int, int] = (0, 0)
     """Range of props (pybullet's textured models), as ``SceneConfig.props``."""
 
