@@ -20,12 +20,14 @@ from agent.idle import IdleConfig
 from flight.configs import MissionConfig
 from flight.console_cli import add_broker_login_arguments, operator_login
 from flight.resume import ResumeError, load_progress, merge_arguments, save_arguments
+from flight.sitl_process import SitlStartError
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
     on_sitl_clock,
     sitl_endpoints,
     sitl_process_config,
+    sitl_start_failed,
     vehicle_configs,
 )
 from orbit.cli_args import add_config_flags, config_error, given_values, host_port, positive_int
@@ -241,6 +243,8 @@ def run_fly(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                 summary = fly(config)
     except ResumeError as exc:
         parser.error(f"--resume: {exc}")
+    except SitlStartError as exc:
+        return sitl_start_failed(exc, parser)
     except (GeofenceError, MountError) as exc:  # refused before arming
         log.error("%s", exc)
         print(f"refused: {exc}")

@@ -35,7 +35,7 @@ FORMAT = "curiosity-flight-progress/1"
 SECRET_ARGUMENTS = ("mqtt_password", "operator_secret", "resume", "func", "command")
 """Options never written to mission.json (a password stays in the environment)."""
 PATH_ARGUMENTS = ("out", "eval_space")
-TUPLE_ARGUMENTS = ("subject", "mqtt")
+TUPLE_ARGUMENTS = ("subject", "mqtt", "props")
 
 
 class ResumeError(ValueError):

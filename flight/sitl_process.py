@@ -14,6 +14,7 @@ import select
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -52,8 +53,15 @@ class SitlProcessConfig:
     """Fly a real autopilot instead of the kinematic vehicle: the pymavlink URL of its
     ground-station stream (PX4 SITL: udpin:0.0.0.0:14550), whose pose the camera renders from;
     the runner flies it on udpin://0.0.0.0:14540. Start PX4 first (docs/px4.md)."""
+    style: str = "flat"
+    """How the simulated world is photographed: flat (the paper's colours), varied (textures,
+    light, haze and sensor) or mixed (either, at even odds by seed); as ``curiosity sitl``'s."""
+    texture_dir: str | None = None
+    """With the varied or mixed style: photographs to cut the world's textures from."""
+    props: tuple[int, int] = (0, 0)
+    """Range of props (pybullet's textured models: duck, teddy, r2d2, ...) in the world."""
     log_path: Path | None = None
-    """The simulator's stderr (its log); None: discarded."""
+    """The simulator's stderr (its log); None: kept only to name why it failed to start."""
     start_timeout_s: float = 90.0
     """For the JSON line (rendering the exploration space comes first)."""
 
@@ -62,6 +70,16 @@ class SitlProcessConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not self.clock_rate > 0:
             raise ValueError(f"clock_rate must be > 0, got {self.clock_rate}")
+
+
+class SitlStartError(RuntimeError):
+    """The simulator exited, or said nothing, before it was ready; the message ends with the
+    last line it logged (for a refused option, its argument error)."""
+
+    def __init__(self, message: str, status: int | None) -> None:
+        super().__init__(message)
+        self.status = status
+        """Its exit status (2: it refused an option), None if it was still running."""
 
 
 class SitlProcess:
@@ -112,6 +130,9 @@ def _command(cfg: SitlProcessConfig) -> list[str]:
         cmd += ["--fixed-camera-pitch", str(cfg.fixed_camera_pitch_deg)]
     if cfg.px4 is not None:
         cmd += ["--px4", cfg.px4]
+    cmd += ["--style", cfg.style, "--props", "{}-{}".format(*cfg.props)]
+    if cfg.texture_dir is not None:
+        cmd += ["--texture-dir", cfg.texture_dir]
     return cmd
 
 
@@ -122,23 +143,48 @@ def _read_line(proc: subprocess.Popen[bytes], timeout_s: float) -> bytes:
     while not buf.endswith(b"\n"):
         left = deadline - time.monotonic()
         if left <= 0:
-            raise TimeoutError(f"sitl printed no connection line within {timeout_s:g} s")
+            raise SitlStartError(f"sitl printed no connection line within {timeout_s:g} s", None)
         ready, _, _ = select.select([proc.stdout], [], [], min(left, 0.5))
         if ready:
             chunk = proc.stdout.read1(4096)  # type: ignore[attr-defined]
             if not chunk:
-                raise RuntimeError(f"sitl exited (status {proc.poll()}) before it was ready")
+                status = proc.wait()
+                raise SitlStartError(f"sitl exited (status {status}) before it was ready", status)
             buf += chunk
     return buf
 
 
+def _last_line(log_file: Any) -> str:
+    """The last non-empty line the simulator logged so far."""
+    log_file.flush()
+    log_file.seek(0, os.SEEK_END)
+    log_file.seek(max(0, log_file.tell() - 4096))
+    lines = [line.strip() for line in log_file.read().decode(errors="replace").splitlines()]
+    return next((line for line in reversed(lines) if line), "")
+
+
 @contextlib.contextmanager
 def running_sitl(cfg: SitlProcessConfig) -> Iterator[SitlProcess]:
-    """Start the simulator, wait for its JSON line, stop it on exit."""
-    stderr: Any = subprocess.DEVNULL
+    """Start the simulator, wait for its JSON line, stop it on exit (SitlStartError, ending
+    with its last log line, if it fails to start)."""
     if cfg.log_path is not None:
         cfg.log_path.parent.mkdir(parents=True, exist_ok=True)
-        stderr = cfg.log_path.open("ab")
+    with cfg.log_path.open("a+b") if cfg.log_path else tempfile.TemporaryFile() as stderr:
+        sitl = _start(cfg, stderr)
+        try:
+            try:
+                line = _read_line(sitl.proc, cfg.start_timeout_s)
+            except SitlStartError as exc:
+                last = _last_line(stderr)
+                raise SitlStartError(f"{exc}: {last}" if last else str(exc), exc.status) from None
+            sitl.info = json.loads(line.splitlines()[0])
+            log.info("sitl started (pid %d): %s", sitl.proc.pid, sitl.info)
+            yield sitl
+        finally:
+            sitl.stop()
+
+
+def _start(cfg: SitlProcessConfig, stderr: Any) -> SitlProcess:
     # Its own session: a Ctrl-C in the terminal reaches the runner only, which then still has a
     # vehicle to bring home (the runner stops the simulator after landing); and it dies with
     # the runner, however the runner ends.
@@ -157,12 +203,4 @@ def running_sitl(cfg: SitlProcessConfig) -> Iterator[SitlProcess]:
         env=env,
         preexec_fn=die_with_parent,
     )
-    sitl = SitlProcess(proc, {})
-    try:
-        sitl.info = json.loads(_read_line(proc, cfg.start_timeout_s).splitlines()[0])
-        log.info("sitl started (pid %d): %s", proc.pid, sitl.info)
-        yield sitl
-    finally:
-        sitl.stop()
-        if stderr is not subprocess.DEVNULL:
-            stderr.close()
+    return SitlProcess(proc, {})

@@ -15,12 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from flight.configs import SurveyConfig
+from flight.sitl_process import SitlStartError
 from flight.vehicle_args import (
     add_vehicle_arguments,
     check_vehicle_arguments,
     on_sitl_clock,
     sitl_endpoints,
     sitl_process_config,
+    sitl_start_failed,
     vehicle_configs,
 )
 from orbit.cli_args import add_config_flags, config_error, given_values
@@ -109,6 +111,8 @@ def run_survey(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         parser.error(f"--out {args.out} holds a survey already: choose another directory")
     try:
         result = survey_sitl(args) if args.sitl else asyncio.run(survey(survey_config(args)))
+    except SitlStartError as exc:
+        return sitl_start_failed(exc, parser)
     except (GeofenceError, MountError) as exc:  # refused before arming
         print(f"refused: {exc}")
         return 3

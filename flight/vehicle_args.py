@@ -5,19 +5,24 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 from typing import Any
 
 from flight.arc import ArcConfig, on_sim_clock
 from flight.geofence import Geofence
 from flight.preflight import MountConfig
-from flight.sitl_process import SitlProcessConfig
+from flight.sitl_process import SitlProcessConfig, SitlStartError
 from flight.vehicle_link import LinkConfig
 from orbit.cli_args import add_config_flags, config_error, given_values, non_negative_int
 from orbit.geometry import OrbitConfig
 
-SITL_FLAGS = ("seed", "clock_rate", "px4")
-"""SitlProcessConfig fields: the simulated scene, its clock, and a real autopilot instead of
-the kinematic vehicle."""
+log = logging.getLogger(__name__)
+
+SITL_FLAGS = ("seed", "clock_rate", "px4", "style", "texture_dir", "props")
+"""SitlProcessConfig fields: the simulated scene, its clock, a real autopilot instead of the
+kinematic vehicle, and the world's look (``curiosity sitl`` checks the look's values)."""
+LOOK_FLAGS = ("style", "texture_dir", "props")
+"""The SITL_FLAGS that build the simulated world's look: meaningless without ``--sitl``."""
 ORBIT_FLAGS = {"distance_m": "--standoff", "elevation_deg": "--elevation"}
 """OrbitConfig fields, by the flags that set them."""
 FENCE_FLAGS = {"max_radius_m": "--max-radius", "max_altitude_m": "--max-altitude"}
@@ -86,6 +91,16 @@ def sitl_process_config(args: argparse.Namespace, **values: Any) -> SitlProcessC
     )
 
 
+def sitl_start_failed(exc: SitlStartError, parser: argparse.ArgumentParser) -> int:
+    """The exit status of a flight whose simulator did not start: one that refused its options
+    (a bad --style, --texture-dir or --props) is a bad option, refused in one line (2); one that
+    died or hung otherwise is a vehicle that never came up (4)."""
+    if exc.status == 2:
+        parser.error(f"the simulator refused its options: {exc}")
+    log.error("the simulator did not start: %s", exc)
+    return 4
+
+
 def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     """Refuse, naming the flag, an orbit, a geofence or a simulator its config refuses."""
     for names, flags, build in (
@@ -99,6 +114,9 @@ def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentP
             build(**given_values(args, names))
         except ValueError as exc:
             config_error(parser, exc, names, flags)
+    if not args.sitl and (look := given_values(args, LOOK_FLAGS)):
+        flags = " and ".join(f"--{n.replace('_', '-')}" for n in look)
+        parser.error(f"{flags}: the simulated world's look needs --sitl")
     try:  # a fixed camera must look where the orbit does
         configs = vehicle_configs(args)
         configs["mount"].check(configs["orbit"].gimbal_pitch_deg)

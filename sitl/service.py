@@ -189,6 +189,7 @@ class SitlService:
             "space": None if space is None else str(space),
             "mission_id": self.config.mission_id,
             "clock_rate": 1.0 if self.config.px4 else self.config.clock_rate,
+            "world": self.scene.metadata(),  # what the camera photographs: kinds, props, look
         }
         log.info("sitl seed %d running: %s", self.config.seed, info)
         return info

@@ -9,7 +9,7 @@ MJPEG, MQTT, WebSocket, the page), as a user in the field would run it.
 from __future__ import annotations
 
 import json
-from concurrent.futures import ThreadPoolExecutor
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ from curiosity_cli import main
 from flight.broker import free_port
 from orbit.coco import read_document, read_space
 from tests.support.browser_operator import CHROMIUM, answer_requests, open_console
+from tests.support.processes import REPO, child_env, curiosity_command
 from trainee.boxes import iou
 
 pytest.importorskip("playwright.sync_api")
@@ -37,15 +38,27 @@ def test_survey_annotate_in_the_console_then_evaluate(
     survey = tmp_path / "survey"
     flags = ["--seed", "5", "--clock-rate", "12", "--settle", "0.05"]
     port = free_port()
-    # Each command runs in a thread of its own: the browser holds this thread's event loop.
-    with ThreadPoolExecutor(1) as pool:
-        flown = pool.submit(main, ["survey", "--sitl", *flags, "--out", str(survey)])
-        assert flown.result(timeout=600) == 0
-        truth = read_space(survey / "sitl_truth")
-        session = pool.submit(main, ["annotate", str(survey), "--port", str(port)])
+    # Subprocesses, not threads (the browser holds this thread's event loop): should the page
+    # fail, ``finally`` stops the session, which otherwise waits for its answers forever.
+    run = subprocess.run(
+        curiosity_command("survey", "--sitl", *flags, "--out", str(survey)),
+        cwd=REPO,
+        env=child_env(),
+        timeout=600,
+    )
+    assert run.returncode == 0
+    truth = read_space(survey / "sitl_truth")
+    session = subprocess.Popen(
+        curiosity_command("annotate", str(survey), "--port", str(port)), cwd=REPO, env=child_env()
+    )
+    try:
         open_console(page, f"http://127.0.0.1:{port}/")
-        answered = answer_requests(page, truth, session.done)
-        assert session.result(timeout=10) == 0
+        answered = answer_requests(page, truth, lambda: session.poll() is not None)
+        assert session.wait(timeout=10) == 0
+    finally:
+        if session.poll() is None:
+            session.kill()
+            session.wait()
     assert answered == 30
     doc = read_document(survey)
     assert all(img["annotated"] and img["annotated_by"] == "console" for img in doc["images"])

@@ -109,3 +109,34 @@ def test_resume_refuses_a_directory_without_a_flight_in_one_line(
     with pytest.raises(SystemExit):
         main(["fly", "--sitl"])  # neither --out nor --resume
     assert "--out DIR is required" in capsys.readouterr().err
+
+
+REAL_VEHICLE = [
+    "--connect",
+    "udp://:14540",
+    "--subject",
+    "1,2,3",
+    "--camera",
+    "http://127.0.0.1:1/",
+]
+
+
+@pytest.mark.parametrize("command", ["fly", "survey"])
+def test_a_look_the_simulator_refuses_is_refused_in_one_line(
+    command: str, bad_files: dict[str, Path], capsys: pytest.CaptureFixture
+) -> None:
+    """The look is checked by ``curiosity sitl`` itself (flight never imports the world), and
+    its refusal reaches the user as this command's own one-line argument error."""
+    out = bad_files["root"] / f"look_{command}"
+    cases = (
+        (["--sitl", "--style", "varied", "--texture-dir", "/nonexistent"], "/nonexistent is not"),
+        (["--sitl", "--style", "sepia"], "invalid choice: 'sepia'"),
+        (["--sitl", "--props", "3-1"], "--props"),
+        (["--style", "varied", *REAL_VEHICLE], "--style: the simulated world's look needs --sitl"),
+    )
+    for flags, named in cases:
+        with pytest.raises(SystemExit) as exit_info:
+            main([command, *flags, "--out", str(out)])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert named in err and "Traceback" not in err, err

@@ -31,7 +31,7 @@ from curiosity_cli import main
 from flight.runtime import die_with_parent
 from orbit.geometry import OrbitConfig
 from tests.support.data import read_jsonl, steps_per_entity
-from tests.support.processes import SHARED, Runner
+from tests.support.processes import SHARED, Runner, sitl_world
 
 TARBALL = SHARED / "px4" / "px4-sitl-sih-v1.16.2.tar.zst"
 GCS_STREAM = "udpin:0.0.0.0:14550"
@@ -163,9 +163,12 @@ def _set_params(**values: float | int) -> None:
 
 
 @pytest.mark.parametrize("px4", [True], indirect=True)
-def test_twelve_agent_steps_on_px4_with_its_gimbal(tmp_path: Path, px4: Any) -> None:
+def test_twelve_agent_steps_on_px4_with_its_gimbal_in_a_varied_world(
+    tmp_path: Path, px4: Any
+) -> None:
     out = tmp_path / "gimbal"
-    status, summary = _fly(out, "--steps", "12", "--stop-when-idle", "0")  # the shipped agent
+    look = ("--style", "varied", "--props", "2")  # textures, light, haze, sensor; two models
+    status, summary = _fly(out, "--steps", "12", "--stop-when-idle", "0", *look)  # shipped agent
     assert status == 0, summary["faults"]
     assert summary["policy"] == "agent" and summary["steps"] == 12
     assert summary["camera_mount"].startswith("gimbal")  # found, and control taken
@@ -180,6 +183,8 @@ def test_twelve_agent_steps_on_px4_with_its_gimbal(tmp_path: Path, px4: Any) -> 
     assert summary["accepted_replies"] >= 1 and summary["training_rounds"] >= 1
     assert len(summary["ap"]) >= 2
     assert steps_per_entity(out / "flight.rrd")["/camera/image"] == list(range(12))
+    world = sitl_world(out / "sitl.log")  # what the camera on PX4's pose photographed
+    assert world["style"] == "varied" and len(world["props"]) == 2
     _print_moves("PX4 with gimbal, agent", summary)
 
 

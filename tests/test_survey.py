@@ -25,6 +25,7 @@ from flight.broker import free_port
 from orbit.coco import RecordingError, read_space, set_annotation, write_space
 from orbit.geometry import OrbitConfig
 from orbit.space import ExplorationSpace, SquareCrop, square_resized, trainee_view
+from tests.support.processes import sitl_world
 
 ORBIT = OrbitConfig()
 CLOCK_RATE = "12"
@@ -79,6 +80,27 @@ def test_surveyed_views_match_the_simulators_rendered_views(surveyed: dict[str, 
     same = np.abs(views - truth).mean(axis=(1, 2, 3))
     opposite = np.abs(views - np.roll(truth, 15, axis=0)).mean(axis=(1, 2, 3))  # 180 deg away
     assert (same < 0.3 * opposite).all(), (same.round(1), opposite.round(1))
+
+
+@pytest.mark.slow
+def test_a_varied_world_is_surveyed_as_the_simulator_photographs_it(
+    surveyed: dict[str, Any], tmp_path: Path
+) -> None:
+    """``--style varied --props 2`` reaches the live camera: the surveyed frames are the
+    simulator's varied renders of the same seed (its truth, with noise drawn frame by frame),
+    not the flat world's."""
+    out = tmp_path / "varied"
+    argv = ["survey", "--sitl", "--seed", "1", "--clock-rate", CLOCK_RATE, "--settle", "0.05"]
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main([*argv, "--style", "varied", "--props", "2", "--out", str(out)]) == 0
+    views = read_space(out, require_annotated=False).views.astype(np.int16)
+    truth = read_space(out / "sitl_truth").views.astype(np.int16)
+    flat = surveyed["truth"].views.astype(np.int16)
+    same = np.abs(views - truth).mean(axis=(1, 2, 3))
+    other = np.abs(views - flat).mean(axis=(1, 2, 3))
+    assert (same < 0.3 * other).all(), (same.round(1), other.round(1))
+    world = sitl_world(out / "sitl.log")
+    assert world["style"] == "varied" and len(world["props"]) == 2
 
 
 @pytest.mark.slow

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import os
 import subprocess
 import sys
@@ -24,6 +25,15 @@ def child_env() -> dict[str, str]:
     """This process's environment, with the repository first on the child's ``PYTHONPATH``."""
     path = os.environ.get("PYTHONPATH")
     return {**os.environ, "PYTHONPATH": str(REPO) if not path else f"{REPO}{os.pathsep}{path}"}
+
+
+def sitl_world(log_path: Path) -> dict:
+    """The world a ``curiosity sitl`` photographed (its scene's metadata: kinds, props, look),
+    from the info it logged when it started running (in ``log_path``, its stderr)."""
+    for line in log_path.read_text().splitlines():
+        if " running: {" in line:
+            return ast.literal_eval(line.split(" running: ", 1)[1])["world"]
+    raise AssertionError(f"{log_path}: the simulator never logged that it was running")
 
 
 class Runner:
