@@ -147,8 +147,10 @@ def _read_line(proc: subprocess.Popen[bytes], timeout_s: float) -> bytes:
         ready, _, _ = select.select([proc.stdout], [], [], min(left, 0.5))
         if ready:
             chunk = proc.stdout.read1(4096)  # type: ignore[attr-defined]
-            if not chunk:
-                status = proc.wait()
+            if not chunk:  # its stdout closed: it is exiting
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=5)
+                status = proc.poll()
                 raise SitlStartError(f"sitl exited (status {status}) before it was ready", status)
             buf += chunk
     return buf
@@ -185,6 +187,7 @@ def running_sitl(cfg: SitlProcessConfig) -> Iterator[SitlProcess]:
 
 
 def _start(cfg: SitlProcessConfig, stderr: Any) -> SitlProcess:
+    """``curiosity sitl`` as a child logging to ``stderr``, with only this mission's secrets."""
     # Its own session: a Ctrl-C in the terminal reaches the runner only, which then still has a
     # vehicle to bring home (the runner stops the simulator after landing); and it dies with
     # the runner, however the runner ends.

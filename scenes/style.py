@@ -13,10 +13,11 @@ learn one kind of picture. The ``varied`` style draws, per scene, what the real 
   are), standoff, and field of view, so the subject spans about 8 px to most of the frame;
 - motion blur along the orbit, sensor noise and JPEG compression like the SITL camera's.
 
-Every value is drawn in :func:`draw_look` from its own stream of the scene's seed, after and
-apart from the flat scene's draws, so the flat style stays bit for bit what it was and the same
-seed always gives the same look. Pixels are developed in :func:`develop`, with noise seeded by
-the scene and the frame, so a view renders the same every time.
+Every value is drawn in :func:`draw_look` from its own stream of the scene's seed (one of
+``generate_scene``'s), apart from the flat scene's draws, so the flat style stays bit for bit
+what it was and the same seed always gives the same look. Pixels are developed in
+:func:`develop`, with noise seeded by the scene and the frame, so a view renders the same
+every time.
 """
 
 from __future__ import annotations
@@ -124,9 +125,11 @@ def _texture(
     return Texture(kind, seed, colours, size, repeat=repeat)
 
 
-def draw_look(seed: int, n_objects: int, photos: tuple[str, ...] = ()) -> Look:
-    """The varied look of the scene drawn from ``seed`` with ``n_objects`` objects."""
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+def draw_look(
+    seed: int, rng: np.random.Generator, n_objects: int, photos: tuple[str, ...] = ()
+) -> Look:
+    """The varied look of the scene of ``seed`` with ``n_objects`` objects, drawn from ``rng``
+    (the look's own stream of that seed: ``scenes.world.generate_scene`` owns the streams)."""
     ground = _texture(rng, 1024, photos, repeat=16)
     objects = tuple(
         _texture(rng, 128, photos) if rng.uniform() < 0.7 else None for _ in range(n_objects)

@@ -310,9 +310,9 @@ def _place(
 
 def generate_scene(config: SceneConfig, seed: int) -> Scene:
     """Draw one scene; the same ``config`` and ``seed`` always give the same scene."""
-    # Separate streams, so adding decoys or props leaves the rest of the scene exactly as it
-    # was (the third child seeds the varied look, scenes/style.py).
-    rng, decoy_rng, _, prop_rng, style_rng = (
+    # Separate streams, so adding decoys, props or a look leaves the rest of the scene exactly
+    # as it was. Their order is fixed: a new stream goes last.
+    rng, decoy_rng, look_rng, prop_rng, style_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)
     )
     kind = config.subject if config.subject is not None else SUBJECTS[rng.integers(len(SUBJECTS))]
@@ -364,7 +364,7 @@ def generate_scene(config: SceneConfig, seed: int) -> Scene:
     varied = config.style == "varied" or (config.style == "mixed" and style_rng.uniform() < 0.5)
     if varied:
         photos = photo_files(config.texture_dir) if config.texture_dir else ()
-        look = draw_look(seed, 1 + len(others), photos)  # props keep their own textures
+        look = draw_look(seed, look_rng, 1 + len(others), photos)  # props keep their textures
     for _ in range(int(prop_rng.integers(config.props[0], config.props[1] + 1))):
         prop = MESH_KINDS[int(prop_rng.integers(len(MESH_KINDS)))]
         part = mesh_part(prop, draw_size(prop_rng, *PROP_SIZE_M), NATURAL)

@@ -52,7 +52,12 @@ def test_varied_scenes_span_more_subject_sizes_and_more_texture() -> None:
 
 def test_haze_grows_with_depth_and_noise_follows_the_frame() -> None:
     look = dataclasses.replace(
-        draw_look(0, 1), haze=0.5, blur_px=1, noise=0.0, jpeg_quality=95, sky=(1.0, 1.0, 1.0)
+        draw_look(0, np.random.default_rng(0), 1),
+        haze=0.5,
+        blur_px=1,
+        noise=0.0,
+        jpeg_quality=95,
+        sky=(1.0, 1.0, 1.0),
     )
     image = np.zeros((32, 32, 3), dtype=np.uint8)
     depth = np.tile(np.linspace(10.0, 400.0, 32), (32, 1))
@@ -64,7 +69,7 @@ def test_haze_grows_with_depth_and_noise_follows_the_frame() -> None:
 
 
 def test_every_procedural_texture_kind_has_two_colours_of_detail() -> None:
-    look = draw_look(5, 40)
+    look = draw_look(5, np.random.default_rng(5), 40)
     for texture in (look.ground, *(t for t in look.objects if t is not None)):
         pixels = texture_pixels(texture)
         assert pixels.shape == (texture.size, texture.size, 3) and pixels.std() > 1.0
