@@ -56,7 +56,8 @@ def truth_at(truth: ExplorationSpace, azimuth_deg: float) -> np.ndarray | None:
 def answer_requests(
     page: Any, truth: ExplorationSpace, finished: Callable[[], bool], timeout_s: float = 120.0
 ) -> int:
-    """Answer each request as it comes until ``finished()``; returns how many were answered."""
+    """Answer each request as it comes until ``finished()``; returns how many were answered.
+    TimeoutError if none comes for ``timeout_s`` (a bound on the wait for each, not on all)."""
     answered, last = 0, None
     deadline = time.monotonic() + timeout_s
     while not finished():
@@ -73,6 +74,7 @@ def answer_requests(
             drag_box(page, box, int(request["width"]), int(request["height"]))
             page.click("#send-box")
         last, answered = request["request_id"], answered + 1
+        deadline = time.monotonic() + timeout_s
     return answered
 
 
