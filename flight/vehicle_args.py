@@ -13,16 +13,23 @@ from flight.geofence import Geofence
 from flight.preflight import MountConfig
 from flight.sitl_process import SitlProcessConfig, SitlStartError
 from flight.vehicle_link import LinkConfig
-from orbit.cli_args import add_config_flags, config_error, given_values, non_negative_int
+from orbit.cli_args import (
+    add_config_flags,
+    config_error,
+    flag_of,
+    given_values,
+    non_negative_int,
+)
 from orbit.geometry import OrbitConfig
 
 log = logging.getLogger(__name__)
 
-SITL_FLAGS = ("seed", "clock_rate", "px4", "style", "texture_dir", "props")
-"""SitlProcessConfig fields: the simulated scene, its clock, a real autopilot instead of the
-kinematic vehicle, and the world's look (``curiosity sitl`` checks the look's values)."""
 LOOK_FLAGS = ("style", "texture_dir", "props")
-"""The SITL_FLAGS that build the simulated world's look: meaningless without ``--sitl``."""
+"""SitlProcessConfig fields that build the simulated world's look (``curiosity sitl`` checks
+their values): meaningless without ``--sitl``."""
+SITL_FLAGS = ("seed", "clock_rate", "px4", *LOOK_FLAGS)
+"""SitlProcessConfig fields: the simulated scene, its clock, a real autopilot instead of the
+kinematic vehicle, and the world's look."""
 ORBIT_FLAGS = {"distance_m": "--standoff", "elevation_deg": "--elevation"}
 """OrbitConfig fields, by the flags that set them."""
 FENCE_FLAGS = {"max_radius_m": "--max-radius", "max_altitude_m": "--max-altitude"}
@@ -115,7 +122,7 @@ def check_vehicle_arguments(args: argparse.Namespace, parser: argparse.ArgumentP
         except ValueError as exc:
             config_error(parser, exc, names, flags)
     if not args.sitl and (look := given_values(args, LOOK_FLAGS)):
-        flags = " and ".join(f"--{n.replace('_', '-')}" for n in look)
+        flags = " and ".join(flag_of(n) for n in look)
         parser.error(f"{flags}: the simulated world's look needs --sitl")
     try:  # a fixed camera must look where the orbit does
         configs = vehicle_configs(args)

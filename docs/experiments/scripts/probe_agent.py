@@ -92,8 +92,8 @@ class ProbePolicy(AgentPolicy):
         self._block |= self.no_reask and view in self._asked
         action = super().act(observation)
         self._block = False
-        if self.watch.config.moves and self.watch.update(action, tracked(observation)):
-            asked = view in self._asked or self._asked_here
+        if self.watch.update(action, tracked(observation)):  # never with --unstick 0
+            asked = view in self._asked
             action = self._last_move if asked and self._last_move is not None else REQUEST
             self.unstuck += 1
             self.watch.reset()
