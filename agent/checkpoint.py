@@ -70,13 +70,14 @@ def network_from_checkpoint(state: dict[str, Any], path: Path, key: str = "netwo
     fit the architecture."""
     weights = state[key].get("lstm.weight_ih_l0")
     # The LSTM's input width tells the inputs: the conv features, the position, maybe the time,
-    # then the coverage, then the trainee's two.
+    # then the coverage, then the trainee's two, then the asked views' distance.
     extra = 0 if weights is None else weights.shape[-1] - CONV_FEATURES - 1
     net = QNetwork(
         state["lstm_hidden"],
         time_input=extra >= 1,
         coverage_input=extra >= 2,
         trainee_input=extra >= 4,
+        asked_input=extra >= 5,
     )
     try:
         net.load_state_dict(state[key])

@@ -192,6 +192,7 @@ TRAIN_FLAGS = (
     "time_input",
     "coverage_input",
     "trainee_input",
+    "asked_input",
     "budgets",
     "batch",
     "seq_len",

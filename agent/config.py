@@ -174,6 +174,10 @@ class TrainConfig:
     """The network also reads the detector's best confidence at the view and the track's age
     (``agent.dqn``; not in the paper; needs ``coverage_input``): whether a view is learnt, and
     how soon the track ends. Widened from a network without them like ``coverage_input``."""
+    asked_input: bool = False
+    """The network also reads the ring distance to the nearest view already asked (``agent.dqn``;
+    not in the paper; needs ``trainee_input``): a view asked in vain looks, without it, like one
+    never asked. Widened from a network without it like ``coverage_input``."""
     replay_steps: int = 30_000
     """Replay capacity in steps (35 KB each: about 1 GB)."""
     learning_starts: int = 2000
@@ -294,6 +298,8 @@ class TrainConfig:
         object.__setattr__(self, "budgets", tuple(int(b) for b in self.budgets))
         if self.trainee_input and not self.coverage_input:
             raise ValueError("trainee_input needs coverage_input")
+        if self.asked_input and not self.trainee_input:
+            raise ValueError("asked_input needs trainee_input")
         if self.decoys[0] > self.decoys[1]:
             raise ValueError(f"decoys must be a range A-B with A <= B, got {self.decoys}")
         for n in self.decoys:  # the scene's own bounds, checked now rather than mid-run

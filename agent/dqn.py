@@ -30,6 +30,13 @@ view, and the age of the current track as a share of the tracker's ``max_updates
 nothing is tracked). The image draws detections by confidence, but a policy that must judge
 when a view has been learnt, or when its track is about to end, reads these more directly;
 and the track's age is not in the image at all.
+
+**Asked input** (not in the paper; ``asked_input=True``, which needs the trainee input): the
+ring distance from the current view to the nearest view already asked, any answer, as the
+coverage measures it, after the trainee's two. Where an ask was answered "not visible" the
+coverage stays at 1 but this is 0: without it a network cannot tell a view it asked in vain
+from one never asked, and second stages learnt to ask there, step aside, come back and ask
+again for a whole episode (docs/experiments/2026-12-20-run-w1-and-props.md).
 """
 
 from __future__ import annotations
@@ -43,7 +50,7 @@ IMAGE_SHAPE = (84, 84, 5)
 CONV_FEATURES = 512
 """Channels of the last convolution, whose output is 1x1: the image's feature vector."""
 
-SCALAR_INPUTS = ("time", "coverage", "confidence", "track_age")
+SCALAR_INPUTS = ("time", "coverage", "confidence", "track_age", "asked")
 """The optional scalar inputs, by the keyword :meth:`QNetwork.forward` takes them and the key
 observations and replay batches carry them under, in the order the LSTM reads them."""
 LSTMState = tuple[torch.Tensor, torch.Tensor]
@@ -59,6 +66,7 @@ class QNetwork(nn.Module):
         time_input: bool = False,
         coverage_input: bool = False,
         trainee_input: bool = False,
+        asked_input: bool = False,
     ) -> None:
         super().__init__()
         # The LSTM's input width is what tells a stored network's inputs (agent.checkpoint).
@@ -66,10 +74,13 @@ class QNetwork(nn.Module):
             raise ValueError("the coverage input comes after the time input: set both")
         if trainee_input and not coverage_input:
             raise ValueError("the trainee input comes after the coverage input: set both")
+        if asked_input and not trainee_input:
+            raise ValueError("the asked input comes after the trainee input: set both")
         self.lstm_hidden = lstm_hidden
         self.time_input = time_input
         self.coverage_input = coverage_input
         self.trainee_input = trainee_input
+        self.asked_input = asked_input
         # 84 -> 20 -> 9 -> 7 -> 1: the 7x7 last kernel sees the whole 7x7 map (paper, Fig. 3).
         self.conv = nn.Sequential(
             nn.Conv2d(IMAGE_SHAPE[2], 32, kernel_size=8, stride=4),
@@ -88,7 +99,7 @@ class QNetwork(nn.Module):
     def input_width(self) -> int:
         """The LSTM's input: the conv features, the position and the scalars read."""
         scalars = int(self.time_input) + int(self.coverage_input) + 2 * int(self.trainee_input)
-        return CONV_FEATURES + 1 + scalars
+        return CONV_FEATURES + 1 + scalars + int(self.asked_input)
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
         """(N, 84, 84, 5) uint8 -> (N, 512, 1, 1) float conv output."""
@@ -105,6 +116,7 @@ class QNetwork(nn.Module):
         coverage: torch.Tensor | None = None,
         confidence: torch.Tensor | None = None,
         track_age: torch.Tensor | None = None,
+        asked: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, LSTMState]:
         """Q values of every step and the LSTM state after the last one.
 
@@ -112,7 +124,7 @@ class QNetwork(nn.Module):
         (1, B, lstm_hidden) or None for zeros (an episode's start), ``time`` (B, T, 1) the
         budget share spent (read only by a network with ``time_input``, which requires it),
         ``coverage`` (B, T, 1) likewise for ``coverage_input``, and ``confidence`` and
-        ``track_age`` for ``trainee_input``.
+        ``track_age`` for ``trainee_input``, and ``asked`` for ``asked_input``.
         Returns q (B, T, 4) and the new state, which a caller acting step by step passes back.
         """
         b, t = image.shape[:2]
@@ -123,6 +135,7 @@ class QNetwork(nn.Module):
             ("coverage", coverage, self.coverage_input),
             ("confidence", confidence, self.trainee_input),
             ("track_age", track_age, self.trainee_input),
+            ("asked", asked, self.asked_input),
         ):
             if read:
                 if value is None:

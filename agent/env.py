@@ -69,6 +69,7 @@ class OrbitEnv(gym.Env):
                 "coverage": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
                 "confidence": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
                 "track_age": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
+                "asked": spaces.Box(0.0, 1.0, (1,), dtype=np.float32),
             }
         )
         self._n = n
@@ -188,6 +189,7 @@ class OrbitEnv(gym.Env):
             self.boxed,
             current,
             self.tracker.age,
+            self.rules.asked,
         )
 
     def _info(self, step: StepInfo) -> dict[str, Any]:

@@ -61,8 +61,8 @@ RESUMABLE_CHANGES = frozenset(
 
 def widened(start: QNetwork, net: QNetwork) -> dict[str, torch.Tensor]:
     """``start``'s weights for ``net``, which may read inputs ``start`` does not (the coverage,
-    the trainee's two): its LSTM weights on them start at zero, so ``net`` acts exactly as
-    ``start``."""
+    the trainee's two, the asked distance): its LSTM weights on them start at zero, so ``net``
+    acts exactly as ``start``."""
     weights = start.state_dict()
     missing = net.input_width() - start.input_width()
     if missing <= 0:
@@ -86,6 +86,8 @@ def _initialise_from(path: Path, config: TrainConfig, q_net: QNetwork) -> None:
         raise CheckpointError(f"{path}: its network reads the coverage, this run's not")
     if start.trainee_input and not config.trainee_input:
         raise CheckpointError(f"{path}: its network reads the trainee input, this run's not")
+    if start.asked_input and not config.asked_input:
+        raise CheckpointError(f"{path}: its network reads the asked input, this run's not")
     q_net.load_state_dict(widened(start, q_net))
 
 

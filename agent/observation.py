@@ -5,8 +5,9 @@ The observation is the 84x84x5 state image (RGB, the tracked box, the detections
 (azimuth / 360), the share of the budget spent (``time / T``), the label coverage (ring
 distance to the nearest view trained with a box, as a share of half the orbit; 1 before any),
 the detector's best confidence at the view (0 with no detection drawn) and the track's age
-(``Tracker.age``: 1 with no track). The paper's network reads the first two; the time-,
-coverage- and trainee-aware ones (:mod:`agent.dqn`) the others too.
+(``Tracker.age``: 1 with no track) and the ring distance to the nearest view asked (as the
+coverage, over every answered ask). The paper's network reads the first two; the time-,
+coverage-, trainee- and asked-aware ones (:mod:`agent.dqn`) the others too.
 """
 
 from __future__ import annotations
@@ -68,10 +69,12 @@ def observation(
     boxed: Iterable[int] = (),
     detections: Detections | None = None,
     track_age: float = 1.0,
+    asked: Iterable[int] = (),
 ) -> Observation:
     """The agent's observation: the state image, the position (azimuth / 360), the budget
     share spent, the label coverage (:func:`coverage` of the views in ``boxed``), the best
-    confidence among ``detections`` (those drawn in the state) and the track's age. The
+    confidence among ``detections`` (those drawn in the state), the track's age and the
+    ring distance to the nearest view in ``asked`` (any answer; :func:`coverage`'s measure). The
     environment and the flight mission both build it here, so the policy sees the same inputs
     in simulation and in flight."""
     scores = detections.scores if detections is not None else np.zeros(0)
@@ -82,4 +85,5 @@ def observation(
         "coverage": np.array([coverage(orbit, view, boxed)], dtype=np.float32),
         "confidence": np.array([scores.max() if len(scores) else 0.0], dtype=np.float32),
         "track_age": np.array([min(1.0, max(0.0, track_age))], dtype=np.float32),
+        "asked": np.array([coverage(orbit, view, asked)], dtype=np.float32),
     }

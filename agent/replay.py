@@ -31,12 +31,12 @@ from orbit.durable import replacing
 
 IMAGE_SHAPE = (84, 84, 5)
 _ARRAYS = (
-    "image", "position", "time", "coverage", "confidence", "track_age", "action", "reward",
-    "done", "transition", "episode", "step", "demo",
+    "image", "position", "time", "coverage", "confidence", "track_age", "asked", "action",
+    "reward", "done", "transition", "episode", "step", "demo",
 )  # fmt: skip
-_OPTIONAL = ("demo", "time", "coverage", "confidence", "track_age")
+_OPTIONAL = ("demo", "time", "coverage", "confidence", "track_age", "asked")
 """Arrays that replay files written before them lack (they load with their defaults)."""
-_ABSENT = {"coverage": 1.0, "confidence": 0.0, "track_age": 1.0}
+_ABSENT = {"coverage": 1.0, "confidence": 0.0, "track_age": 1.0, "asked": 1.0}
 """The value of a scalar input where an observation lacks it: no label, no detection, no
 track. Steps past a run's end read it too."""
 _STATE = ("state_h", "state_c")
@@ -71,6 +71,8 @@ class SequenceReplay:
         self.confidence = np.zeros(capacity_steps, dtype=np.float32)
         self.track_age = np.ones(capacity_steps, dtype=np.float32)
         """The detector's best confidence and the track's age (read with trainee_input)."""
+        self.asked = np.ones(capacity_steps, dtype=np.float32)
+        """The distance to the nearest view asked (read with asked_input; 1 where absent)."""
         self.action = np.zeros(capacity_steps, dtype=np.int8)
         self.reward = np.zeros(capacity_steps, dtype=np.float32)
         self.done = np.zeros(capacity_steps, dtype=bool)
@@ -157,8 +159,8 @@ class SequenceReplay:
         less than ``seq_len // 2`` steps before: such a run starts from the true zero LSTM state
         (``exact_start``) and is trained on every step, so early steps are trained as often as
         later ones. Returns ``obs`` (B, L+1, 84, 84, 5) uint8, ``position``, ``time``,
-        ``coverage``, ``confidence`` and ``track_age`` (B, L+1, 1) float32, ``action`` (B, L)
-        int64, ``reward``, ``done``, ``valid`` and ``demo`` (B, L) float32,
+        ``coverage``, ``confidence``, ``track_age`` and ``asked`` (B, L+1, 1) float32,
+        ``action`` (B, L) int64, ``reward``, ``done``, ``valid`` and ``demo`` (B, L) float32,
         ``exact_start`` (B,) bool and ``start`` (B,) slot indices; where the buffer keeps LSTM
         states, also ``state_h`` and ``state_c`` (B, state_size) at each run's first step.
         """

@@ -62,6 +62,7 @@ def network_for(config: TrainConfig) -> QNetwork:
         time_input=config.time_input,
         coverage_input=config.coverage_input,
         trainee_input=config.trainee_input,
+        asked_input=config.asked_input,
     )
 
 

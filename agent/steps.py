@@ -93,6 +93,8 @@ class StepRules:
         self.tracked: np.ndarray | None = None
         self.boxed: set[int] = set()
         """Views trained on with a box (the operator's or the tracker's): the label coverage."""
+        self.asked: set[int] = set()
+        """Views whose ask was answered, a box or "not visible": the asked input."""
         self.time = 0
         self.steps = 0
         self._trained = False
@@ -121,6 +123,7 @@ class StepRules:
         """The operator's answer to the plan's ask: a training round with it, then the tracker
         starts on the box in ``image`` (or stops, for "not visible")."""
         self.train(sample, box)
+        self.asked.add(self.view)
         if box is None:
             self.tracker.reset()
         else:

@@ -32,6 +32,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "time_input": False,
     "coverage_input": False,
     "trainee_input": False,
+    "asked_input": False,
     "budgets": (),
     "guides": (),
     "guide_fraction": 0.0,

@@ -161,7 +161,7 @@ class Mission:
         rules, cfg, age = self.rules, self.config, self.tracker.age
         state = draw_state(view84, rules.tracked, dets, AGENT_SIZE / image.shape[1])
         return observation(
-            state, cfg.orbit, rules.view, rules.time, cfg.steps, rules.boxed, dets, age
+            state, cfg.orbit, rules.view, rules.time, cfg.steps, rules.boxed, dets, age, rules.asked
         )
 
     # --- the flight ---
@@ -476,6 +476,7 @@ class Mission:
             "rejected_count": self.rejected_count,
             "training_rounds": self.training_rounds,
             "boxed_views": sorted(self.rules.boxed),
+            "asked_views": sorted(self.rules.asked),
             "ap": self.ap_history,
             "visited": self.visited,
             "framed": self.framed,

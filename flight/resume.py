@@ -85,6 +85,7 @@ def save_progress(mission: Any) -> None:
         "time": rules.time,
         "rule_steps": rules.steps,
         "boxed": sorted(rules.boxed),
+        "asked": sorted(rules.asked),
         "requests": mission.requests,
         "accepted": mission.accepted,
         "training_rounds": mission.training_rounds,
@@ -139,6 +140,8 @@ def apply_progress(mission: Any, progress: dict[str, Any]) -> None:
     rules.reset(int(progress["view"]))
     rules.time, rules.steps = int(progress["time"]), int(progress["rule_steps"])
     rules.boxed = {int(v) for v in progress["boxed"]}
+    # Progress files from before the asked input: every boxed view was asked or tracked.
+    rules.asked = {int(v) for v in progress.get("asked", progress["boxed"])}
     mission.completed_steps = mission.resumed_at = int(progress["steps_done"])
     mission.requests, mission.accepted = int(progress["requests"]), int(progress["accepted"])
     mission.training_rounds = int(progress["training_rounds"])

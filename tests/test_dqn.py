@@ -116,6 +116,7 @@ def obs_of(episode: int, step: int) -> dict[str, np.ndarray]:
         "coverage": np.array([1 - step / 300], dtype=np.float32),
         "confidence": np.array([step / 400], dtype=np.float32),
         "track_age": np.array([1 - step / 500], dtype=np.float32),
+        "asked": np.array([1 - step / 600], dtype=np.float32),
     }
 
 
@@ -345,6 +346,41 @@ def test_a_trainee_aware_network_reads_confidence_and_track_age(tmp_path: Path) 
     save_checkpoint({"format": "curiosity-dqn/1", "lstm_hidden": 32,
                      "network": fresh.state_dict()}, tmp_path / "t.pt")  # fmt: skip
     assert AgentPolicy.from_checkpoint(tmp_path / "t.pt").network.trainee_input
+
+
+def test_an_asked_aware_network_reads_the_asked_distance(tmp_path: Path) -> None:
+    image, position = images(2, 3)
+    time, cover, conf, age = (torch.rand(2, 3, 1) for _ in range(4))
+    with pytest.raises(ValueError, match="after the trainee"):
+        QNetwork(lstm_hidden=32, time_input=True, coverage_input=True, asked_input=True)
+    torch.manual_seed(5)
+    aware = QNetwork(32, time_input=True, coverage_input=True, trainee_input=True).eval()
+    asked = QNetwork(32, True, True, True, asked_input=True).eval()
+    assert asked.input_width() == aware.input_width() + 1
+    near, far = torch.zeros(2, 3, 1), torch.ones(2, 3, 1)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="asked="):
+            asked(image, position, None, time, cover, conf, age)
+        inputs = (image, position, None, time, cover, conf, age)
+        assert not torch.allclose(asked(*inputs, near)[0], asked(*inputs, far)[0])
+        asked.load_state_dict(widened(aware, asked))  # acts as the network it starts from
+        for a in (near, far):
+            torch.testing.assert_close(asked(*inputs, a)[0], aware(*inputs)[0])
+
+    replay = SequenceReplay(100, seq_len=4)
+    fill(replay, [5, 7])
+    batch = replay.sample(8, np.random.default_rng(2))
+    steps = batch["obs"][..., 0, 0, 1].astype(np.float32)
+    np.testing.assert_allclose(batch["asked"][..., 0], np.where(steps > 0, 1 - steps / 600, 1))
+    torch.manual_seed(6)
+    fresh = QNetwork(32, True, True, True, asked_input=True)
+    td_loss(fresh, fresh, to_tensors(batch), 0.99).backward()
+    assert fresh.lstm.weight_ih_l0.grad[:, -1].abs().sum() > 0  # its column learns
+
+    save_checkpoint({"format": "curiosity-dqn/1", "lstm_hidden": 32,
+                     "network": fresh.state_dict()}, tmp_path / "a.pt")  # fmt: skip
+    loaded = AgentPolicy.from_checkpoint(tmp_path / "a.pt").network
+    assert loaded.asked_input and loaded.trainee_input
 
 
 # -- checkpoints and the policy ----------------------------------------------------------------

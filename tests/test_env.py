@@ -114,6 +114,27 @@ def test_coverage_follows_the_views_trained_with_a_box(env: OrbitEnv) -> None:
     assert env.boxed == set()  # a new episode starts uncovered
 
 
+def test_asked_tells_a_view_asked_in_vain_from_one_never_asked(env: OrbitEnv) -> None:
+    for scene in range(77, 200):  # a scene with a view that hides the subject
+        env.reset(seed=3, options={"scene_seed": scene})
+        hidden = [v for v in range(30) if env.space.box(v) is None]
+        if hidden:
+            break
+    assert hidden, "no scene hides its subject from any view"
+    obs, _ = env.reset(seed=3, options={"scene_seed": scene, "start_view": hidden[0]})
+    assert obs["asked"][0] == 1.0
+    obs, *_ = env.step(REQUEST)  # answered "not visible": nothing covered, but asked
+    assert obs["coverage"][0] == 1.0 and obs["asked"][0] == 0.0
+    assert env.rules.asked == {hidden[0]} and env.boxed == set()
+    for k in range(1, 3):
+        obs, *_ = env.step(RIGHT)
+        assert obs["asked"][0] == pytest.approx(k / 15)
+    obs, *_ = env.step(LEFT)
+    assert obs["asked"][0] == pytest.approx(1 / 15)
+    env.reset(seed=3, options={"scene_seed": scene})
+    assert env.rules.asked == set()
+
+
 def test_stay_without_a_track_trains_nothing_and_costs_no_time(env: OrbitEnv) -> None:
     env.reset(seed=4, options={"scene_seed": 78})
     env.detector.rounds.clear()

@@ -610,8 +610,12 @@ def test_an_interrupted_flight_resumes_where_it_stopped(tmp_path: Path) -> None:
     assert 1 <= first["steps"] < 30 and answers
     # The APs of the completed steps; the summary may hold one more, of the step the signal
     # cut short, which the resumed flight flies again.
-    saved_ap = load_progress(out)["ap"]
+    progress = load_progress(out)
+    saved_ap = progress["ap"]
     assert first["ap"][: len(saved_ap)] == saved_ap and len(first["ap"]) - len(saved_ap) <= 1
+    # The asked views (the agent's asked input) come back too: those of the answers saved.
+    answered = {ORBIT.view_index(a["azimuth_deg"]) for a in answers}
+    assert progress["asked"] and set(progress["asked"]) <= answered
     assert main(["fly", "--resume", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["resumed_at"] == first["steps"] and summary["steps"] == 30
@@ -620,6 +624,9 @@ def test_an_interrupted_flight_resumes_where_it_stopped(tmp_path: Path) -> None:
     assert summary["safe_state"] == "returned and landed"
     resumed_answers = _answers(out)
     assert resumed_answers[: len(answers)] == answers  # nothing accepted was lost
+    assert set(progress["asked"]) <= set(summary["asked_views"])
+    answered = {ORBIT.view_index(a["azimuth_deg"]) for a in resumed_answers}
+    assert set(summary["asked_views"]) == answered
     assert len(resumed_answers) == summary["accepted_replies"] > len(answers)
     assert steps_per_entity(out / "flight.rrd")["/camera/image"] == list(range(first["steps"]))
     resumed = steps_per_entity(out / "flight-resumed-1.rrd")["/camera/image"]
