@@ -187,6 +187,7 @@ TRAIN_FLAGS = (
     "n_envs",
     "budget",
     "w_p",
+    "return_cost",
     "lr",
     "stored_state",
     "time_input",

@@ -37,6 +37,10 @@ class EnvConfig:
     """Weight of the learning reward against the asking penalty."""
     reward_scale: float = 10.0
     """Factor on the AP gain before clipping to [-1, 1]."""
+    return_cost: float = 0.0
+    """Reward taken off a move back to the view the previous move left, when neither move
+    trained (not in the paper; 0: its reward). Second stages learnt that back-and-forth as a way
+    to pass time without asking, and stayed in it for whole episodes (agent.md)."""
     detector: str = "fast"
     """Trainee detector: "fast", "naive" or "ssd300"."""
     detection_threshold: float = DETECTION_THRESHOLD
@@ -55,6 +59,8 @@ class EnvConfig:
             raise ValueError(f"w_p must be in [0, 1], got {self.w_p}")
         if not self.reward_scale > 0.0:
             raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
+        if self.return_cost < 0.0:
+            raise ValueError(f"return_cost must be >= 0, got {self.return_cost}")
 
     @property
     def orbit(self) -> OrbitConfig:
@@ -239,6 +245,9 @@ class TrainConfig:
     ``SceneConfig.props``."""
     w_p: float = 0.8
     """Weight of the learning reward against the asking penalty (paper: 0.8)."""
+    return_cost: float = 0.0
+    """Reward taken off a move back to the view the previous move left, when neither move
+    trained (0: the paper's reward)."""
     detector: str = "fast"
     """Trainee detector (see EnvConfig)."""
     fixed_scene: int | None = None
@@ -335,6 +344,7 @@ class TrainConfig:
             budget=self.budget,
             max_steps=4 * self.budget,
             w_p=self.w_p,
+            return_cost=self.return_cost,
             detector=self.detector,
         )
 

@@ -6,8 +6,9 @@ The step rules (what stay, request and the moves do, and the tracker after each)
 per episode (rendered by scene seed, or ``options["space"]``, a recorded real orbit), the
 simulator's truth as the operator's answer, the trainee's AP over the whole space after each
 training round, and the reward after step i, ``w_p clip(10 (P_i - P_{i-1}), -1, 1) +
-(1 - w_p) R_gt`` with ``R_gt = -1`` on a request. ``max_steps`` caps all steps, timed or not,
-so that no episode runs forever (stays with nothing tracked cost no time).
+(1 - w_p) R_gt`` with ``R_gt = -1`` on a request, less ``return_cost`` for a move back to the
+view the previous move left when neither move trained. ``max_steps`` caps all steps, timed or
+not, so that no episode runs forever (stays with nothing tracked cost no time).
 
 Importing this module registers the environment as ``curiosity/Orbit-v0``
 (``gymnasium.make("agent.env:curiosity/Orbit-v0")`` imports and makes it in one call).
@@ -111,6 +112,8 @@ class OrbitEnv(gym.Env):
         self.P = [self.ap]
         self.u: list[int] = []
         self.actions: list[int] = []
+        self._left: int | None = None
+        """The view an untrained move just left (``return_cost``); None after any other step."""
         info = StepInfo(STAY, self.view, False, False, None, False, 0, 0)
         return self._observation(), self._info(info)
 
@@ -171,6 +174,10 @@ class OrbitEnv(gym.Env):
             self.P.append(self.ap)
             self.u.append(int(info.requested))
         r = reward(self.config, self.ap - previous, info.requested)
+        idle_move = plan.moves and not info.trained
+        if idle_move and plan.next_view == self._left:
+            r -= self.config.return_cost
+        self._left = plan.view if idle_move else None
         terminated = self.time >= self.budget
         truncated = not terminated and self.steps >= self._max_steps
         return self._observation(), r, terminated, truncated, self._info(info)

@@ -33,6 +33,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "coverage_input": False,
     "trainee_input": False,
     "asked_input": False,
+    "return_cost": 0.0,
     "budgets": (),
     "guides": (),
     "guide_fraction": 0.0,

@@ -135,6 +135,23 @@ def test_asked_tells_a_view_asked_in_vain_from_one_never_asked(env: OrbitEnv) ->
     assert env.rules.asked == set()
 
 
+def test_a_move_back_to_the_view_just_left_costs_when_neither_move_trained() -> None:
+    env = OrbitEnv(EnvConfig(budget=12, max_steps=30, return_cost=0.05))
+    env.reset(seed=5, options={"scene_seed": 79, "start_view": 4})
+    costs = [env.step(a)[1] for a in (LEFT, RIGHT, LEFT, LEFT, RIGHT, STAY, LEFT)]
+    # No ask, no track: nothing trains and the AP never moves, so the reward is the cost alone.
+    # A stay ends the back-and-forth (the agent cannot choose one with nothing tracked).
+    assert costs == pytest.approx([0.0, -0.05, -0.05, 0.0, -0.05, 0.0, 0.0])
+    obs, *_ = env.step(REQUEST)
+    if env.tracked is None:
+        pytest.skip("the ask at this view started no track")
+    # With a track each move trains on the view it leaves: a back-and-forth then costs nothing.
+    for action in (RIGHT, LEFT):
+        before = env.ap
+        _, r, *_ = env.step(action)
+        assert r == pytest.approx(reward(env.config, env.ap - before, False))
+
+
 def test_stay_without_a_track_trains_nothing_and_costs_no_time(env: OrbitEnv) -> None:
     env.reset(seed=4, options={"scene_seed": 78})
     env.detector.rounds.clear()
