@@ -142,9 +142,8 @@ def test_a_move_back_to_the_view_just_left_costs_when_neither_move_trained() -> 
     # No ask, no track: nothing trains and the AP never moves, so the reward is the cost alone.
     # A stay ends the back-and-forth (the agent cannot choose one with nothing tracked).
     assert costs == pytest.approx([0.0, -0.05, -0.05, 0.0, -0.05, 0.0, 0.0])
-    obs, *_ = env.step(REQUEST)
-    if env.tracked is None:
-        pytest.skip("the ask at this view started no track")
+    env.step(REQUEST)
+    assert env.tracked is not None, "the ask at view 7 of scene 79 started no track"
     # With a track each move trains on the view it leaves: a back-and-forth then costs nothing.
     for action in (RIGHT, LEFT):
         before = env.ap
