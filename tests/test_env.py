@@ -143,7 +143,7 @@ def test_a_move_back_to_the_view_just_left_costs_when_neither_move_trained() -> 
     # A stay ends the back-and-forth (the agent cannot choose one with nothing tracked).
     assert costs == pytest.approx([0.0, -0.05, -0.05, 0.0, -0.05, 0.0, 0.0])
     env.step(REQUEST)
-    assert env.tracked is not None, "the ask at view 7 of scene 79 started no track"
+    assert env.tracked is not None, "the ask at view 6 of scene 79 started no track"
     # With a track each move trains on the view it leaves: a back-and-forth then costs nothing.
     for action in (RIGHT, LEFT):
         before = env.ap
