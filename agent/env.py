@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from agent.config import EnvConfig
+from agent.idle import IdleConfig, IdleWatch
 from agent.observation import Observation, draw_state, observation
 from agent.steps import STAY, StepInfo, StepRules
 from orbit.space import AGENT_SIZE, ExplorationSpace
@@ -78,6 +79,9 @@ class OrbitEnv(gym.Env):
         self.budget = self.config.budget
         """The time budget T of the current episode (``options["budget"]``, else the config's)."""
         self._max_steps = self.config.max_steps
+        self._returns = IdleWatch(IdleConfig(moves=2))
+        """``return_cost``'s rule: a move chosen with nothing tracked (it trains nothing) that
+        reverses the one before, as ``agent.idle`` counts the back-and-forth."""
 
     # -- episode ---------------------------------------------------------------------------
     def reset(
@@ -112,8 +116,7 @@ class OrbitEnv(gym.Env):
         self.P = [self.ap]
         self.u: list[int] = []
         self.actions: list[int] = []
-        self._left: int | None = None
-        """The view an untrained move just left (``return_cost``); None after any other step."""
+        self._returns.reset()
         info = StepInfo(STAY, self.view, False, False, None, False, 0, 0)
         return self._observation(), self._info(info)
 
@@ -174,10 +177,8 @@ class OrbitEnv(gym.Env):
             self.P.append(self.ap)
             self.u.append(int(info.requested))
         r = reward(self.config, self.ap - previous, info.requested)
-        idle_move = plan.moves and not info.trained
-        if idle_move and plan.next_view == self._left:
+        if self._returns.update(plan.action, plan.box is not None):
             r -= self.config.return_cost
-        self._left = plan.view if idle_move else None
         terminated = self.time >= self.budget
         truncated = not terminated and self.steps >= self._max_steps
         return self._observation(), r, terminated, truncated, self._info(info)
