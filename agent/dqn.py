@@ -9,7 +9,8 @@ sequence drawn from the middle of an episode would begin from a zero state the a
 had. With stored states (R2D2) it begins from the state the acting network had there, possibly
 stale by a few thousand updates, which the burn-in then refreshes.
 
-Shapes: B sequences of T steps; images (B, T, 84, 84, 5) uint8 as the environment emits them,
+Shapes: B sequences of T steps; images (B, T, 84, 84, 5) uint8 as the environment emits them
+(or already :func:`scaled`, (B, T, 5, 84, 84) float),
 positions (B, T, 1) float in [0, 1), Q values (B, T, 4).
 
 **Time input** (not in the paper; ``time_input=True``): the share of the time budget already
@@ -102,10 +103,18 @@ class QNetwork(nn.Module):
         return CONV_FEATURES + 1 + scalars + int(self.asked_input)
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
-        """(N, 84, 84, 5) uint8 -> (N, 512, 1, 1) float conv output."""
-        # HWC -> CHW as a view: the result is channels_last in memory, which oneDNN prefers.
-        x = image.permute(0, 3, 1, 2).float().div_(255.0)
-        return self.conv(x)
+        """(N, 84, 84, 5) uint8, or :func:`scaled` images -> (N, 512) float conv output.
+
+        The last convolution's 7x7 kernel covers its whole 7x7 input, so it is a matrix
+        product, and is computed as one: oneDNN's backward of that convolution took 5.8x as
+        long as the product's on this project's CPU (0.198 s against 0.034 s per update's
+        272 images, one thread), most of an update's time. The weights stay a convolution's,
+        so checkpoints load unchanged.
+        """
+        x = scaled(image) if image.dtype == torch.uint8 else image
+        x = self.conv[:-2](x)
+        last = self.conv[-2]
+        return F.relu(F.linear(x.flatten(1), last.weight.flatten(1), last.bias))
 
     def forward(
         self,
@@ -120,15 +129,16 @@ class QNetwork(nn.Module):
     ) -> tuple[torch.Tensor, LSTMState]:
         """Q values of every step and the LSTM state after the last one.
 
-        ``image`` (B, T, 84, 84, 5) uint8, ``position`` (B, T, 1) float, ``state`` (h, c) each
-        (1, B, lstm_hidden) or None for zeros (an episode's start), ``time`` (B, T, 1) the
+        ``image`` (B, T, 84, 84, 5) uint8 (or :func:`scaled`), ``position`` (B, T, 1) float,
+        ``state`` (h, c) each (1, B, lstm_hidden) or None for zeros (an episode's start),
+        ``time`` (B, T, 1) the
         budget share spent (read only by a network with ``time_input``, which requires it),
         ``coverage`` (B, T, 1) likewise for ``coverage_input``, and ``confidence`` and
         ``track_age`` for ``trainee_input``, and ``asked`` for ``asked_input``.
         Returns q (B, T, 4) and the new state, which a caller acting step by step passes back.
         """
         b, t = image.shape[:2]
-        feats = self.features(image.reshape(b * t, *image.shape[2:])).reshape(b, t, CONV_FEATURES)
+        feats = self.features(image.flatten(0, 1)).reshape(b, t, CONV_FEATURES)
         scalars = [position.reshape(b, t, 1).to(feats.dtype)]
         for name, value, read in (
             ("time", time, self.time_input),
@@ -147,6 +157,15 @@ class QNetwork(nn.Module):
         # Removing the mean advantage makes V and A identifiable (Wang et al., Eq. 9).
         q = value + advantage - advantage.mean(dim=2, keepdim=True)
         return q, new_state
+
+
+def scaled(image: torch.Tensor) -> torch.Tensor:
+    """(..., 84, 84, 5) uint8 -> (..., 5, 84, 84) float in [0, 1]: what the convolutions read.
+
+    HWC -> CHW as a view: the result is channels_last in memory, which oneDNN prefers. A
+    caller that runs two networks on the same images (:func:`td_loss`) scales them once.
+    """
+    return image.movedim(-1, -3).float().div_(255.0)
 
 
 STAY = 0
@@ -275,9 +294,10 @@ def td_loss(
     if "state_h" in batch:
         state = (batch["state_h"].unsqueeze(0), batch["state_c"].unsqueeze(0))
     scalars = {k: batch[k] for k in SCALAR_INPUTS if k in batch}
-    q_all, _ = online(obs, pos, state, **scalars)
+    images = scaled(obs)  # once for both networks
+    q_all, _ = online(images, pos, state, **scalars)
     with torch.no_grad():
-        q_target_all, _ = target(obs, pos, state, **scalars)
+        q_target_all, _ = target(images, pos, state, **scalars)
     targets = double_q_targets(
         q_all[:, 1:].detach(),
         q_target_all[:, 1:],
@@ -307,6 +327,7 @@ __all__ = [
     "latter_half_mask",
     "margin_loss",
     "masked",
+    "scaled",
     "sequence_loss",
     "td_loss",
     "trained_steps",

@@ -47,7 +47,7 @@ def images(b: int, t: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 # -- the network ----------------------------------------------------------------------------
 def test_shapes(net: QNetwork) -> None:
     image, position = images(2, 3)
-    assert net.features(image[:, 0]).shape == (2, 512, 1, 1)
+    assert net.features(image[:, 0]).shape == (2, 512)
     with torch.no_grad():
         q, (h, c) = net(image, position)
     assert q.shape == (2, 3, 4) and h.shape == c.shape == (1, 2, 32)
