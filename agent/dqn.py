@@ -111,7 +111,7 @@ class QNetwork(nn.Module):
         product, and is computed as one: oneDNN's backward of that convolution took 5.8x as
         long as the product's on this project's CPU (0.198 s against 0.034 s per update's
         272 images, one thread), most of an update's time. The weights stay a convolution's,
-        so checkpoints load unchanged.
+        so checkpoints load unchanged, and ``self.conv`` run whole gives the same features.
         """
         x = scaled(image) if image.dtype == torch.uint8 else image
         x = self.conv[:-2](x)
@@ -133,10 +133,10 @@ class QNetwork(nn.Module):
 
         ``image`` (B, T, 84, 84, 5) uint8 (or :func:`scaled`), ``position`` (B, T, 1) float,
         ``state`` (h, c) each (1, B, lstm_hidden) or None for zeros (an episode's start),
-        ``time`` (B, T, 1) the
-        budget share spent (read only by a network with ``time_input``, which requires it),
-        ``coverage`` (B, T, 1) likewise for ``coverage_input``, and ``confidence`` and
-        ``track_age`` for ``trainee_input``, and ``asked`` for ``asked_input``.
+        ``time`` (B, T, 1) the budget share spent (read only by a network with
+        ``time_input``, which requires it), ``coverage`` (B, T, 1) likewise for
+        ``coverage_input``, and ``confidence`` and ``track_age`` for ``trainee_input``, and
+        ``asked`` for ``asked_input``.
         Returns q (B, T, 4) and the new state, which a caller acting step by step passes back.
         """
         b, t = image.shape[:2]

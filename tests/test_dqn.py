@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from agent.agent_policy import AgentPolicy
 from agent.checkpoint import (
@@ -19,7 +20,14 @@ from agent.checkpoint import (
     save_checkpoint,
 )
 from agent.config import EnvConfig, TrainConfig
-from agent.dqn import QNetwork, double_q_targets, latter_half_mask, sequence_loss, td_loss
+from agent.dqn import (
+    QNetwork,
+    double_q_targets,
+    latter_half_mask,
+    scaled,
+    sequence_loss,
+    td_loss,
+)
 from agent.env import OrbitEnv
 from agent.policies import make_policy
 from agent.replay import SequenceReplay
@@ -51,6 +59,19 @@ def test_shapes(net: QNetwork) -> None:
     with torch.no_grad():
         q, (h, c) = net(image, position)
     assert q.shape == (2, 3, 4) and h.shape == c.shape == (1, 2, 32)
+
+
+def test_features_are_the_convolutions_output() -> None:
+    # features() computes the last convolution as a matrix product: it must be that layer.
+    torch.manual_seed(1)
+    net = QNetwork(lstm_hidden=32)
+    image, _ = images(3, 1, seed=2)
+    with torch.no_grad():
+        nn.init.normal_(net.conv[-2].bias)  # a zero bias would hide a mislaid one
+        direct = net.conv(scaled(image[:, 0])).flatten(1)
+        torch.testing.assert_close(net.features(image[:, 0]), direct, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(net.features(scaled(image[:, 0])), direct, rtol=1e-5, atol=1e-5)
+    assert direct.gt(0).any()  # not all clipped away by the ReLU
 
 
 def test_stepping_with_the_state_equals_the_whole_sequence(net: QNetwork) -> None:
