@@ -84,7 +84,8 @@ class QNetwork(nn.Module):
         self.asked_input = asked_input
         # 84 -> 20 -> 9 -> 7 -> 1: the 7x7 last kernel sees the whole 7x7 map (paper, Fig. 3).
         # ReLUs in place: no convolution's output is needed after its ReLU, and writing them
-        # into fresh buffers made an update 12% slower (0.570 s against 0.502 s, one thread).
+        # into fresh buffers made an update 4% slower on a quiet machine (one thread), 12%
+        # on a busy one.
         self.conv = nn.Sequential(
             nn.Conv2d(IMAGE_SHAPE[2], 32, kernel_size=8, stride=4),
             nn.ReLU(inplace=True),
