@@ -116,8 +116,8 @@ class QNetwork(nn.Module):
         """
         x = scaled(image) if image.dtype == torch.uint8 else image
         x = self.conv[:-2](x)
-        last = self.conv[-2]
-        return F.relu(F.linear(x.flatten(1), last.weight.flatten(1), last.bias), inplace=True)
+        last, relu = self.conv[-2], self.conv[-1]
+        return relu(F.linear(x.flatten(1), last.weight.flatten(1), last.bias))
 
     def forward(
         self,
