@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from agent.allocator import keep_freed_memory
 from agent.checkpoint import (
     TRAINING_KEYS,
     CheckpointError,
@@ -104,6 +105,7 @@ class Learner:
             raise FileExistsError(
                 f"{self.ckpt_path} exists: resume it or choose another output directory"
             )
+        keep_freed_memory()  # an update then reuses its buffers instead of faulting them in
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
         self.q_net = network_for(config)
