@@ -16,7 +16,7 @@ for set_ in "$@"; do
   esac
   out=runs/val5/$set_/$name
   mkdir -p runs/val5/$set_
-  [ -f $out/results.json ] || nice -n 10 .venv/bin/curiosity evaluate --workers 1 --strategies agent --checkpoint $ckpt --episodes 15 --budget 100 $args --out $out > $out.log 2>&1
+  [ -f $out/results.json ] || nice -n ${NICE:-10} .venv/bin/curiosity evaluate --workers 1 --strategies agent --checkpoint $ckpt --episodes 15 --budget 100 $args --out $out > $out.log 2>&1
   .venv/bin/python - $out/results.json $set_ $name <<'PY'
 import json, sys
 a = json.load(open(sys.argv[1]))["strategies"]["agent"]
