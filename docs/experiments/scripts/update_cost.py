@@ -53,24 +53,25 @@ def batch_of(config: TrainConfig) -> dict[str, torch.Tensor]:
     return batch
 
 
-def synthetic_update() -> Callable[[], None]:
-    """An update of the widest network on :func:`batch_of`'s batch."""
+def synthetic_update() -> Callable[[], float]:
+    """An update of the widest network on :func:`batch_of`'s batch; it returns the loss."""
     config = TrainConfig()
     net = QNetwork(config.lstm_hidden, True, True, True, True)
     target = copy.deepcopy(net)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     batch = batch_of(config)
 
-    def update() -> None:
+    def update() -> float:
         loss = td_loss(net, target, batch, config.gamma)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        return float(loss)
 
     return update
 
 
-def learner_update(run_dir: Path) -> Callable[[], None]:
+def learner_update(run_dir: Path) -> Callable[[], float]:
     """A real learner's update, its replay filled by one round of train's default episodes."""
     from agent.env import OrbitEnv
     from agent.learner import Learner
