@@ -4,8 +4,9 @@ Every gradient update allocates and frees the same large buffers: the batch's im
 (38 MB at the default batch), each convolution's output and gradient (up to 14 MB), oneDNN's
 scratch space. glibc's malloc hands blocks above its mmap threshold back to the kernel when they
 are freed, and trims the top of its heap once enough there is free, so the next update touches
-fresh pages again and takes a page fault on every one. On this project's 2-core machine that
-was 13,000-21,000 minor faults per update and 15-19% of the update's CPU time (one thread;
+fresh pages again and takes a page fault on every one. On this project's 2-core machine a
+learner of train's default recipe took 9,000-11,000 minor faults per update, and the tuning
+saves 6-8% of the update's CPU time (one thread; 15-19% on a fresh process's random batch;
 ``docs/experiments/2026-12-20-ray-scale-out.md``, "Memory kept for reuse"). Fixing the mmap
 threshold at glibc's ceiling and never trimming keep those blocks in the heap, where the next
 update reuses them: no faults, and the same arithmetic, so a run's numbers do not change.
@@ -30,8 +31,8 @@ M_MMAP_THRESHOLD = -3
 
 MMAP_THRESHOLD_MAX = 32 * 1024 * 1024
 """The largest mmap threshold glibc accepts on 64-bit (``HEAP_MAX_SIZE / 2``). Blocks above
-it still come from mmap when the heap has no free block that size; in an update the heap
-has one after the first (measured: no faults)."""
+it still come from mmap when the heap has no free block that size; after a few updates the
+heap has one (measured: a median of 0 faults per update)."""
 
 NEVER_TRIM = 2**31 - 1
 """The largest trim threshold ``mallopt`` takes (an int, 2 GiB): freed memory at the heap's
