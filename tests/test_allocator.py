@@ -52,7 +52,7 @@ def test_updates_reuse_their_memory_and_compute_the_same() -> None:
     if not tuned["tuned"]:
         pytest.skip("this libc has no mallopt (not glibc)")
     # The tuned heap grows over the first few updates until it holds every buffer an update
-    # needs; plain glibc goes on faulting 17,000-26,000 pages in per update (measured here).
+    # needs; plain glibc goes on faulting pages in (1,500-26,000 per update, measured here).
     late_tuned, late_plain = sum(tuned["faults"][3:]), sum(plain["faults"][3:])
     assert late_tuned < 0.25 * late_plain, (tuned["faults"], plain["faults"])
     assert tuned["losses"] == plain["losses"]  # where the memory comes from changes no number

@@ -9,7 +9,9 @@ with stored LSTM states) and every optional input, so the network is the widest 
 Its contents are random: an update's cost does not depend on them. With ``--learner`` it is a
 real :class:`agent.learner.Learner` of train's default recipe, its replay filled by one round
 of episodes, doing :meth:`~agent.learner.Learner.update` (replay sampling, gradient clipping
-and the weight average included), as the trainer's process does it.
+and the weight average included), as the trainer's process does it. Only that mode has the
+learner's malloc tuning (:mod:`agent.allocator`, which :class:`~agent.learner.Learner` applies);
+the random batch runs on plain malloc, so that the two modes side by side show its effect.
 
 Prints one line per thread count: the medians of ``--repeats`` updates after ``--warmup``
 updates (wall seconds, CPU seconds and minor page faults per update), and the profile's five
