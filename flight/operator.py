@@ -258,7 +258,12 @@ class OperatorChannel:
         over the next seconds (:data:`REPUBLISH_AFTER_S`). The operator lost the broker too and
         may come back later than the drone: a copy sent before it has subscribed again is lost
         (the restarted broker keeps no sessions). The console's page and the simulated
-        operator show each request id once; a second reply to one is a duplicate."""
+        operator show each request id once; a second reply to one is a duplicate.
+
+        The first connection has nothing to catch up on: re-sending then would only copy each
+        request asked in the next 7 s, even one answered a moment before."""
+        if self._session.outages == 0:
+            return
         await self._publish_waiting(client)
         if self._catch_up is not None:
             self._catch_up.cancel()

@@ -279,6 +279,22 @@ def test_other_sites_cannot_answer(drone: Any) -> None:
         assert json.loads(ws.recv(timeout=5))["type"] == "hello"
 
 
+def recv_until(ws: Any, done: Any, linger_s: float = 0.0) -> list[dict[str, Any]]:
+    """The page's messages up to the first for which ``done(message)``, then any that follow
+    within ``linger_s`` (10 s bounds the wait for each)."""
+    seen: list[dict[str, Any]] = []
+    while not seen or not done(seen[-1]):
+        seen.append(json.loads(ws.recv(timeout=10)))
+    with contextlib.suppress(TimeoutError):
+        while linger_s > 0:
+            seen.append(json.loads(ws.recv(timeout=linger_s)))
+    return seen
+
+
+def not_visible(request_id: str) -> str:
+    return json.dumps({"version": 1, "request_id": request_id, "visible": False, "box": None})
+
+
 def test_a_page_hears_its_own_answer_as_answered_not_withdrawn(drone: Any) -> None:
     """The broker echoes the console's reply back to it, perhaps before the publish returns:
     that echo must not reach the page as "withdrawn: answered by someone"."""
@@ -287,20 +303,42 @@ def test_a_page_hears_its_own_answer_as_answered_not_withdrawn(drone: Any) -> No
     channel, console, bg = drone
     with connect(console.url.replace("http", "ws") + "ws", open_timeout=5) as ws:
         asked = bg.submit(channel.request(view(96, 64), 11, 132.0, 110))
-        seen: list[dict[str, Any]] = []
-        while not any(m["type"] == "request" for m in seen):
-            seen.append(json.loads(ws.recv(timeout=10)))
-        rid = next(m for m in seen if m["type"] == "request")["request"]["request_id"]
-        ws.send(json.dumps({"version": 1, "request_id": rid, "visible": False, "box": None}))
+        rid = recv_until(ws, lambda m: m["type"] == "request")[-1]["request"]["request_id"]
+        ws.send(not_visible(rid))
         assert asked.result(10).visible is False
-        after: list[dict[str, Any]] = []
-        while not any(m.get("request_id") == rid for m in after):
-            after.append(json.loads(ws.recv(timeout=10)))
-        with contextlib.suppress(TimeoutError):  # anything else about it that follows
-            while True:
-                after.append(json.loads(ws.recv(timeout=0.5)))
+        after = recv_until(ws, lambda m: m.get("request_id") == rid, linger_s=0.5)
     about = [m["type"] for m in after if m.get("request_id") == rid]
     assert about == ["answered"]
+
+
+def test_a_request_delivered_again_after_its_answer_is_not_shown_again(drone: Any) -> None:
+    """QoS 1 delivers at least once. A copy of a request that arrives after its answer (CI saw
+    one 15 ms after the reply) would sit first in the page's queue, asking for a view no one
+    waits for, ahead of the real next request."""
+    import aiomqtt
+    from websockets.sync.client import connect
+
+    channel, console, bg = drone
+    op = console.config.operator
+
+    async def publish_again(request: dict[str, Any]) -> None:
+        async with aiomqtt.Client(op.host, op.port, timeout=5) as client:
+            await client.publish(op.request_topic, json.dumps(request), qos=1, timeout=5)
+
+    with connect(console.url.replace("http", "ws") + "ws", open_timeout=5) as ws:
+        asked = bg.submit(channel.request(view(96, 64), 13, 156.0, 130))
+        request = recv_until(ws, lambda m: m["type"] == "request")[-1]["request"]
+        rid = request["request_id"]
+        ws.send(not_visible(rid))
+        assert asked.result(10).visible is False
+        recv_until(ws, lambda m: m["type"] == "answered" and m["request_id"] == rid)
+        bg.submit(publish_again(request)).result(10)
+        asked = bg.submit(channel.request(view(96, 64), 14, 168.0, 140))
+        after = recv_until(ws, lambda m: m["type"] == "request", linger_s=0.5)
+        shown = [m["request"]["request_id"] for m in after if m["type"] == "request"]
+        assert rid not in shown and rid not in console.pending
+        ws.send(not_visible(shown[0]))
+        assert asked.result(10).visible is False
 
 
 HOSTILE_MESSAGES = (

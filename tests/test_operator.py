@@ -487,6 +487,33 @@ def test_an_operator_back_after_the_drone_still_gets_the_waiting_request() -> No
     assert seen == 1 and sent == 1  # one request taken up, one answer, however many copies
 
 
+def test_a_request_goes_out_once_when_no_outage_came(mosquitto: MosquittoBroker) -> None:
+    """The copies after a reconnect are for an operator who lost the broker too. Without an
+    outage there is nobody to catch up, and each copy reaches the operator after the original
+    (CI saw one arrive just after its answer)."""
+    import aiomqtt
+
+    cfg = OperatorConfig(port=mosquitto.port, mission_id="once", timeout_s=3.5)
+    copies: list[str] = []
+
+    async def main() -> None:
+        async with aiomqtt.Client("127.0.0.1", mosquitto.port, timeout=5) as listener:
+            await listener.subscribe(cfg.request_topic, qos=1, timeout=5)
+
+            async def count() -> None:
+                async for message in listener.messages:
+                    copies.append(json.loads(bytes(message.payload))["request_id"])
+
+            counting = asyncio.create_task(count())
+            async with OperatorChannel(cfg) as channel:
+                with pytest.raises(OperatorTimeout):  # 3.5 s: past the copies at 1 and 3 s
+                    await channel.request(view(), 0, 0.0, 7)
+            counting.cancel()
+
+    run(main(), timeout=30.0)
+    assert len(copies) == 1
+
+
 def test_without_the_missions_secret_no_reply_is_accepted(mosquitto: MosquittoBroker) -> None:
     """A client on the broker that lacks the mission's secret cannot train the drone: its
     replies (unsigned, or signed with another secret) are refused; the operator's are not."""
