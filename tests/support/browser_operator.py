@@ -62,7 +62,11 @@ def answer_requests(
     deadline = time.monotonic() + timeout_s
     while not finished():
         if time.monotonic() > deadline:
-            raise TimeoutError(f"answered {answered} requests; no more came in {timeout_s} s")
+            shown = page.evaluate("[current && current.request.request_id, queue.length]")
+            raise TimeoutError(
+                f"answered {answered} requests (the last {last}); no other came in {timeout_s} s;"
+                f" the page shows {shown[0]} with {shown[1]} waiting"
+            )
         request = page.evaluate("current && image ? current.request : null")
         if request is None or request["request_id"] == last:
             time.sleep(0.05)
