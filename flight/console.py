@@ -48,6 +48,7 @@ from orbit.mqtt_session import Session
 from orbit.protocol import (
     PROTOCOL_VERSION,
     REJECT_UNKNOWN,
+    RecentIds,
     ReplyError,
     parse_message,
     parse_reply,
@@ -59,9 +60,6 @@ log = logging.getLogger(__name__)
 
 PAGE = "console_page.html"
 LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "::1"})
-FINISHED_KEPT = 4096
-"""Ids of answered and expired requests remembered, so that a copy of one that arrives later
-is not shown again (QoS 1 delivers at least once: a broker may hand over a request twice)."""
 
 
 @dataclass(frozen=True)
@@ -135,7 +133,9 @@ class Console:
         self.refused: list[tuple[str, str]] = []
         self._page = resources.files("flight").joinpath(PAGE).read_text("utf-8")
         self._waiting: OrderedDict[str, _Waiting] = OrderedDict()
-        self._finished: OrderedDict[str, None] = OrderedDict()  # answered or expired, oldest first
+        # Answered or expired: a copy that comes later is not shown again (QoS 1 delivers at
+        # least once, so a broker may hand over a request twice).
+        self._finished = RecentIds()
         self._status: str | None = None
         self._pages: set[ServerConnection] = set()
         self._client: aiomqtt.Client | None = None
@@ -283,7 +283,7 @@ class Console:
             log.warning("console refused an answer: %s; %r", reason, excerpt)
             await self._send(page, _dumps("refused", request_id=request_id, reason=reason))
             return
-        self._finish(request_id)
+        self._finished.add(request_id)
         self.published.append(reply)
         log.info("answer to %s published (%s)", request_id, "box" if box is not None else "none")
         self._broadcast(_dumps("answered", request_id=request_id, reply=reply))
@@ -349,15 +349,15 @@ class Console:
         if not ok or not all(type(v) is int and v > 0 for v in size):
             log.warning("console: ignoring a malformed request %r", str(doc)[:160])
             return
-        timeout = doc.get("timeout_s")
-        deadline = None
-        if type(timeout) in (int, float) and timeout > 0:
-            deadline = time.monotonic() + float(timeout)
         if doc["request_id"] in self._finished:
             log.info(
                 "console: request %s came again, answered or expired; not shown", doc["request_id"]
             )
             return
+        timeout = doc.get("timeout_s")
+        deadline = None
+        if type(timeout) in (int, float) and timeout > 0:
+            deadline = time.monotonic() + float(timeout)
         waiting = _Waiting(doc, deadline)
         self._waiting[doc["request_id"]] = waiting
         while len(self._waiting) > self.config.max_pending or (
@@ -368,12 +368,6 @@ class Console:
         log.info("request %s (step %s) for the operator", doc["request_id"], doc.get("step"))
         self._broadcast(self._request_message(waiting))
 
-    def _finish(self, request_id: str) -> None:
-        """Remember that ``request_id`` needs no answer any more (see :data:`FINISHED_KEPT`)."""
-        self._finished[request_id] = None
-        while len(self._finished) > FINISHED_KEPT:
-            self._finished.popitem(last=False)
-
     def _waiting_bytes(self) -> int:
         return sum(len(w.request["image_jpeg_b64"]) for w in self._waiting.values())
 
@@ -381,7 +375,7 @@ class Console:
         """Another operator (or this console) answered: take the request off every page."""
         request_id = doc.get("request_id")
         if isinstance(request_id, str) and self._waiting.pop(request_id, None) is not None:
-            self._finish(request_id)
+            self._finished.add(request_id)
             who = doc.get("operator") if isinstance(doc.get("operator"), str) else "someone"
             reason = f"answered by {who}"
             self._broadcast(_dumps("withdrawn", request_id=request_id, reason=reason))
@@ -394,7 +388,7 @@ class Console:
             for request_id, waiting in list(self._waiting.items()):
                 if waiting.deadline is not None and now > waiting.deadline:
                     del self._waiting[request_id]
-                    self._finish(request_id)
+                    self._finished.add(request_id)
                     reason = "expired: the drone stopped waiting"
                     self._broadcast(_dumps("withdrawn", request_id=request_id, reason=reason))
 

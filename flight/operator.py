@@ -25,7 +25,6 @@ import json
 import logging
 import time
 import uuid
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
@@ -45,6 +44,7 @@ from orbit.protocol import (  # noqa: F401 - the protocol's names stay importabl
     REJECT_LATE,
     REJECT_UNKNOWN,
     SECRET_ENV,
+    RecentIds,
     ReplyError,
     check_signature,
     parse_reply,
@@ -61,7 +61,6 @@ REJECTED_SAMPLES = 100
 """Rejected replies kept (and logged at WARNING) in full; later ones are only counted, so a
 flood of hostile messages costs neither memory nor log space."""
 STATUS_TIMEOUT_S = 1.0  # a status is stale by the next step; never hold the flight up for one
-_FORGET_AFTER = 4096  # ids of finished requests kept to tell late/duplicate from unknown
 
 
 class OperatorError(RuntimeError):
@@ -214,7 +213,7 @@ class OperatorChannel:
         )
         self._reader: asyncio.Task[None] | None = None
         self._pending: dict[str, _Pending] = {}
-        self._finished: OrderedDict[str, str] = OrderedDict()  # id -> "late" | "answered"
+        self._finished = RecentIds()  # id -> "late" | "answered"
         self._catch_up: asyncio.Task[None] | None = None  # re-sends after a reconnect
         self._closed = False
 
@@ -388,9 +387,7 @@ class OperatorChannel:
 
     def _finish(self, request_id: str, how: str) -> None:
         self._pending.pop(request_id, None)
-        self._finished[request_id] = how
-        while len(self._finished) > _FORGET_AFTER:
-            self._finished.popitem(last=False)
+        self._finished.add(request_id, how)
 
     def _reject(self, reason: str, payload: bytes) -> None:
         self.rejected_count += 1

@@ -15,6 +15,7 @@ import hmac
 import json
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
@@ -116,6 +117,32 @@ def reply_mac(doc: dict[str, Any], secret: str) -> str:
     body = {k: doc.get(k) for k in SIGNED_FIELDS}
     canonical = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hmac.new(secret.encode(), canonical.encode(), hashlib.sha256).hexdigest()
+
+
+RECENT_IDS = 4096
+"""Request ids each party keeps after it is done with them: enough to tell a copy or a late
+reply from an unknown id, bounded so that a flood of ids costs no more memory."""
+
+
+class RecentIds:
+    """The last :data:`RECENT_IDS` request ids a party finished with, each with a note (such as
+    "late" or "answered"); the oldest is forgotten first."""
+
+    def __init__(self, keep: int = RECENT_IDS) -> None:
+        self._keep = keep
+        self._ids: OrderedDict[str, str] = OrderedDict()
+
+    def add(self, request_id: str, note: str = "") -> None:
+        self._ids[request_id] = note
+        while len(self._ids) > self._keep:
+            self._ids.popitem(last=False)
+
+    def get(self, request_id: str) -> str | None:
+        """The note of ``request_id``, None if it is not (or no longer) kept."""
+        return self._ids.get(request_id)
+
+    def __contains__(self, request_id: object) -> bool:
+        return request_id in self._ids
 
 
 def signed(reply: dict[str, Any], secret: str | None) -> dict[str, Any]:

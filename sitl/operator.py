@@ -17,7 +17,6 @@ import base64
 import json
 import logging
 import uuid
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Self
@@ -27,7 +26,7 @@ import cv2
 import numpy as np
 
 from orbit.mqtt_session import NODELAY, Session
-from orbit.protocol import PROTOCOL_VERSION, signed
+from orbit.protocol import PROTOCOL_VERSION, RecentIds, signed
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +55,6 @@ HOSTILE_VARIANTS = (
 """Malformed replies a hostile operator sends; all but ``duplicate`` go before the real reply.
 ``deep_nesting``, ``long_number`` and ``huge_number`` are the payloads that once raised
 RecursionError, ValueError and OverflowError inside the parser and silenced the channel."""
-SEEN_REQUESTS = 4096
-"""Request ids remembered, so that a request the drone sends again is answered once, as a
-person at the console (whose page shows each request once) would."""
 
 
 @dataclass(frozen=True)
@@ -123,7 +119,9 @@ class SimulatedOperator:
         self.hostile_sent = 0
         self.refused = 0
         self.bad_requests = 0
-        self._seen: OrderedDict[str, None] = OrderedDict()  # request ids already taken up
+        # Request ids already taken up: one the drone sends again is answered once, as a person
+        # at the console (whose page shows each request once) would.
+        self._seen = RecentIds()
         self._rng = np.random.default_rng(config.seed)
         self._session = Session(
             "simulated operator",
@@ -198,9 +196,7 @@ class SimulatedOperator:
             return None
         if req["request_id"] in self._seen:  # a copy the drone sent again after an outage
             return None
-        self._seen[req["request_id"]] = None
-        while len(self._seen) > SEEN_REQUESTS:
-            self._seen.popitem(last=False)
+        self._seen.add(req["request_id"])
         self.requests.append(req["frame_id"])
         return req
 
