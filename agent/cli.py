@@ -74,6 +74,7 @@ EVAL_FLAGS = (
     "texture_dir",
     "detector",
     "checkpoint",
+    "lap_moves",
     "starts",
     "max_steps",
     "workers",
@@ -86,6 +87,7 @@ EVAL_TYPES = {
     "starts": positive_int,
     "max_steps": positive_int,
     "workers": positive_int,
+    "lap_moves": non_negative_int,
 }
 
 

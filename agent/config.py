@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from agent.idle import LAP_MOVES
 from agent.policies import BASELINES, make_policy
 from orbit.geometry import OrbitConfig
 from scenes.seeds import EPISODE_SEED_STRIDE, SEED_OFFSET
@@ -94,6 +95,9 @@ class EvalConfig:
     """Trainee detector, as in :class:`EnvConfig`."""
     checkpoint: str | None = None
     """Weights of the learned agent; required when ``"agent"`` is among the strategies."""
+    lap_moves: int = LAP_MOVES
+    """The agent's lap guard: it asks after this many moves in a row with nothing tracked
+    (``agent.agent_policy``; 0: the network alone, as trained)."""
     workers: int = 1
     """Processes running (strategy, episode) jobs; 1 runs everything in this process."""
     scenes: tuple[str, ...] = ()
@@ -109,6 +113,8 @@ class EvalConfig:
         for name in ("episodes", "budget", "workers", "starts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lap_moves < 0:
+            raise ValueError(f"lap_moves must be >= 0, got {self.lap_moves}")
         if not self.strategies:
             raise ValueError("strategies must not be empty")
         if len(set(self.strategies)) != len(self.strategies):

@@ -127,12 +127,14 @@ def check_scenes(scenes: tuple[str, ...], n_views: int, size: int = 128) -> dict
     return spaces
 
 
-def build_policy(name: str, env: OrbitEnv, checkpoint: str | None = None) -> Policy:
-    """A fresh policy for one episode; ``"agent"`` loads the learned agent from ``checkpoint``,
-    and the oracle looks ahead in ``env``."""
+def build_policy(
+    name: str, env: OrbitEnv, checkpoint: str | None = None, lap_moves: int | None = None
+) -> Policy:
+    """A fresh policy for one episode; ``"agent"`` loads the learned agent from ``checkpoint``
+    (with its lap guard after ``lap_moves``), and the oracle looks ahead in ``env``."""
     if name == "oracle":
         return OraclePolicy(env)
-    return make_policy(name, checkpoint=checkpoint)
+    return make_policy(name, checkpoint=checkpoint, lap_moves=lap_moves)
 
 
 def run_episode(
@@ -231,11 +233,12 @@ def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
         raise ValueError("nothing to merge")
 
     def settings(results: dict[str, Any]) -> dict[str, Any]:
-        ignored = ("strategies", "checkpoint", "workers")
+        ignored = ("strategies", "checkpoint", "lap_moves", "workers")
         config = {**ADDED_SETTINGS, **results["config"]}
         return {k: v for k, v in config.items() if k not in ignored}
 
-    first, strategies, checkpoint = parts[0], {}, parts[0]["config"].get("checkpoint")
+    first, strategies = parts[0], {}
+    checkpoint, lap_moves = first["config"].get("checkpoint"), first["config"].get("lap_moves", 0)
     expected = settings(first)
     for k, part in enumerate(parts):
         if part.get("plan") != first.get("plan") or settings(part) != expected:
@@ -246,10 +249,13 @@ def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
             if name in strategies:
                 raise ValueError(f"strategy {name} is in more than one evaluation")
             strategies[name] = summary
-        if "agent" in part["strategies"]:
+        if "agent" in part["strategies"]:  # the agent's settings are those of its part
             checkpoint = part["config"].get("checkpoint")
+            lap_moves = part["config"].get("lap_moves", 0)  # evaluations before the guard: 0
     add_imp_vs_random(strategies)
-    config = dict(first["config"], strategies=list(strategies), checkpoint=checkpoint)
+    config = dict(
+        first["config"], strategies=list(strategies), checkpoint=checkpoint, lap_moves=lap_moves
+    )
     return {"config": config, "plan": first.get("plan"), "strategies": strategies}
 
 
@@ -268,7 +274,9 @@ class EpisodeRunner:
         if item.scene is not None and item.scene not in self.spaces:
             cfg = self.env.config
             self.spaces.update(check_scenes((item.scene,), cfg.orbit.n_views, cfg.scene.image_size))
-        policy = build_policy(strategy, self.env, self.config.checkpoint)
+        policy = build_policy(
+            strategy, self.env, self.config.checkpoint, lap_moves=self.config.lap_moves
+        )
         return run_episode(strategy, self.env, policy, item, self.spaces)
 
 

@@ -20,6 +20,12 @@ from dataclasses import dataclass
 
 from agent.steps import LEFT, RIGHT, STAY
 
+LAP_MOVES = 30
+"""Default of the learned agent's lap guard (``agent.agent_policy.AgentPolicy.lap_moves``):
+moves in a row with nothing tracked, before any box, after which it asks. One lap of the
+paper's 30-view orbit, after which every view has been seen. Unlike the idle pattern below, a
+lap in one direction before any box ends with an ask, not with the orbit."""
+
 
 @dataclass(frozen=True)
 class IdleConfig:
@@ -77,4 +83,4 @@ def idle_point(
     return None
 
 
-__all__ = ["IdleConfig", "IdleWatch", "idle_point"]
+__all__ = ["LAP_MOVES", "IdleConfig", "IdleWatch", "idle_point"]

@@ -287,10 +287,11 @@ def _agent_network(path: str) -> Any:
     return AgentPolicy.from_checkpoint(path).network
 
 
-def make_policy(name: str, checkpoint: str | None = None) -> Policy:
+def make_policy(name: str, checkpoint: str | None = None, lap_moves: int | None = None) -> Policy:
     """A policy by strategy name: random, orbit, jumpN, histT, askAstayKgapG, uncertainty,
-    disagreeT, or agent (the learned agent, from ``checkpoint`` or the shipped weights). The
-    oracle looks ahead in the environment, which builds it (:func:`agent.evaluate.build_policy`)."""
+    disagreeT, or agent (the learned agent, from ``checkpoint`` or the shipped weights, with
+    its lap guard after ``lap_moves``, None: the default). The oracle looks ahead in the
+    environment, which builds it (:func:`agent.evaluate.build_policy`)."""
     if name == "agent":
         from agent.agent_policy import AgentPolicy
 
@@ -298,7 +299,10 @@ def make_policy(name: str, checkpoint: str | None = None) -> Policy:
         if not path.is_file():
             hint = "" if checkpoint else " (no trained agent ships yet: pass --checkpoint)"
             raise ValueError(f"agent checkpoint {path} not found{hint}")
-        return AgentPolicy(_agent_network(str(path.resolve())))
+        network = _agent_network(str(path.resolve()))
+        if lap_moves is None:
+            return AgentPolicy(network)
+        return AgentPolicy(network, lap_moves=lap_moves)
     if name == "random":
         return RandomPolicy()
     if name == "orbit":

@@ -228,7 +228,9 @@ class Evaluator:
         from agent.evaluate import run_episode, summarize
 
         episodes = [
-            run_episode("agent", self.env, AgentPolicy(network), item) for item in self.plan
+            # The network alone (no lap guard): what training learnt, as it learnt it.
+            run_episode("agent", self.env, AgentPolicy(network, lap_moves=0), item)
+            for item in self.plan
         ]
         summary = summarize(episodes, self.eval_config.budget)
         returns = [episode_return(ep["P"], ep["u"], self.env) for ep in episodes]

@@ -657,6 +657,45 @@ def test_the_policy_never_asks_twice_at_a_view_without_moving() -> None:
 
 
 @pytest.mark.slow
+def test_the_lap_guard_asks_after_a_lap_of_moves_with_nothing_tracked() -> None:
+    # A network that always values moving right highest, then asking, in the real environment:
+    # alone it circles and never asks; with the guard it asks after `lap` moves in a row with
+    # nothing tracked until a box comes, and at no other time.
+    torch.manual_seed(0)
+    circler = QNetwork(lstm_hidden=16).eval()
+    with torch.no_grad():
+        circler.advantage.weight.zero_()
+        circler.advantage.bias.copy_(torch.tensor([0.0, 1.0, -1.0, 2.0]))  # stay, ask, L, R
+    env = OrbitEnv(EnvConfig(budget=40, max_steps=80))
+    lap = 6
+
+    def run(policy: AgentPolicy) -> tuple[list[int], list[bool]]:
+        obs, _ = env.reset(seed=1, options={"scene_seed": 77, "n_obs": (12, 12)})
+        policy.reset(seed=1)
+        done, tracked = False, []
+        while not done:
+            tracked.append(bool(obs["image"][..., 3].any()))
+            obs, _, terminated, truncated, _info = env.step(policy.act(obs))
+            done = terminated or truncated
+        return list(env.actions), tracked
+
+    alone, _ = run(AgentPolicy(circler, lap_moves=0))
+    assert REQUEST not in alone and set(alone) == {RIGHT}
+    actions, tracked = run(AgentPolicy(circler, lap_moves=lap))
+    asks = [i for i, a in enumerate(actions) if a == REQUEST]
+    assert asks and asks[0] == lap
+    boxed_at = tracked.index(True)  # the test needs an answered ask and idle laps after it
+    assert sum(not t for t in tracked[boxed_at:]) > lap
+    idle, boxed = 0, False  # moves in a row chosen with nothing tracked; a box came
+    for action, was_tracked in zip(actions, tracked, strict=True):
+        boxed |= was_tracked
+        assert (action == REQUEST) == (idle >= lap and not boxed)
+        idle = idle + 1 if action == RIGHT and not was_tracked else 0
+    with pytest.raises(ValueError, match="lap_moves"):
+        AgentPolicy(circler, lap_moves=-1)
+
+
+@pytest.mark.slow
 def test_export_keeps_only_the_policy(tmp_path: Path) -> None:
     from agent.checkpoint import POLICY_KEYS, export_policy, load_checkpoint
 

@@ -273,19 +273,32 @@ def test_merged_evaluations_equal_one_run_of_all_their_strategies(
         assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
+def part(name: str, **config: object) -> dict:
+    """A results.json of one strategy on a one-episode plan, with these settings."""
+    summary = {"itb": 0.1}
+    return {"config": {"budget": 100, **config}, "plan": [1], "strategies": {name: summary}}
+
+
 def test_an_evaluation_made_before_props_existed_still_merges() -> None:
     """Baselines evaluated once are merged with agents evaluated later; a setting added in
     between takes the value the older evaluation had, and only a real difference refuses."""
     from agent.evaluate import merge_results
 
-    def part(name: str, **config: object) -> dict:
-        summary = {"itb": 0.1}
-        return {"config": {"budget": 100, **config}, "plan": [1], "strategies": {name: summary}}
-
     old, new = part("orbit"), part("agent", props=[0, 0])
     assert set(merge_results([old, new])["strategies"]) == {"orbit", "agent"}
     with pytest.raises(ValueError, match="props"):
         merge_results([old, part("agent", props=[1, 3])])
+
+
+def test_a_merge_keeps_the_lap_guard_of_the_agent_s_part() -> None:
+    """The guard changes only the agent: baselines merge with an agent run with or without it,
+    and the merged settings say which the agent had (0 for evaluations from before it)."""
+    from agent.evaluate import merge_results
+
+    baselines = part("orbit", lap_moves=30)
+    assert merge_results([baselines, part("agent", lap_moves=0)])["config"]["lap_moves"] == 0
+    assert merge_results([part("agent", lap_moves=12), baselines])["config"]["lap_moves"] == 12
+    assert merge_results([baselines, part("agent")])["config"]["lap_moves"] == 0
 
 
 def test_default_strategies_are_the_baselines() -> None:
