@@ -12,14 +12,14 @@ network has no such mask in training, and its greedy action sometimes repeated t
 14 times in a row at an obstructed view. The check needs the policy's own last actions, which
 the state image does not show, so it lives here and not in the network's mask.
 
-The policy also asks once it has moved a full lap in a row with nothing tracked before any box
-came (``lap_moves``, 30 by default): the lap guard. Until a box comes no step trains, and after
-a lap the drone has seen every view it will see, so without an ask the episode ends where it
-began (P_T = P_0). The network trained with an ask penalty of 0.3 (run X2) did that in one
-test episode of 60. Once a box has come the guard stays out of the way: asking again after
-every idle lap raised P where one box had not been enough, but it doubled the asks on the
-test sets, and an ask at a partly hidden view can hand the tracker a box too small for the
-next views (one such episode fell from P 0.99 to 0.03 in two rounds). The numbers are in
+The policy also asks when it has moved a full lap in a row with nothing tracked before any box
+came (the lap guard, ``agent.idle.LapGuard``). Until a box comes no step trains, and after a
+lap the drone has seen every view it will see, so without an ask the episode ends where it
+began: run X2's network did that in one test episode of 60 (P_T = P_0). After a box the guard
+can also ask after each idle lap at a view where the detector's best confidence is below
+``LapGuard.confidence`` (off by default): one box is sometimes not enough and the network
+circles to the end of the budget (the drone-scale ring at T = 240: P 0.73-0.85 with one box),
+but on the validation sets those asks cost half the ITB for little P. The numbers are in
 ``docs/experiments/2026-12-24-lap-guard.md``.
 """
 
@@ -32,7 +32,7 @@ import torch
 
 from agent.checkpoint import load_checkpoint, network_from_checkpoint
 from agent.dqn import SCALAR_INPUTS, LSTMState, QNetwork, allowed_actions
-from agent.idle import LAP_MOVES
+from agent.idle import LapGuard
 from agent.steps import LEFT, REQUEST, RIGHT, STAY
 
 Observation = dict[str, np.ndarray]
@@ -64,20 +64,17 @@ class AgentPolicy:
         network: QNetwork,
         epsilon: float = 0.0,
         repeat_asks: bool = False,
-        lap_moves: int = LAP_MOVES,
+        guard: LapGuard | None = None,
     ) -> None:
         """``repeat_asks``: let the network ask again at a view without moving (the module
-        docstring says why not), as in training. ``lap_moves``: moves in a row with nothing
-        tracked, before any box, after which the policy asks at the next view it may ask at
-        (0: never, the network alone, as in training)."""
+        docstring says why not), as in training. ``guard``: the lap guard (None: the default
+        one; ``LapGuard(moves=0)``: the network alone, as in training)."""
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
-        if lap_moves < 0:
-            raise ValueError(f"lap_moves must be >= 0, got {lap_moves}")
         self.network = network.eval()
         self.epsilon = epsilon
         self.repeat_asks = repeat_asks
-        self.lap_moves = lap_moves
+        self.guard = guard or LapGuard()
         self.reset()
 
     @classmethod
@@ -114,8 +111,7 @@ class AgentPolicy:
             action = int(self._rng.choice(np.flatnonzero(allowed)))
         else:
             action = int(np.where(allowed, q, -np.inf).argmax())
-        guard = self.lap_moves and not self._boxed and self._idle_moves >= self.lap_moves
-        if guard and allowed[REQUEST]:
+        if allowed[REQUEST] and self._guard_asks(observation):
             action = REQUEST
         moving = action in (LEFT, RIGHT)
         self._idle_moves = self._idle_moves + 1 if moving and not allowed[STAY] else 0
@@ -124,6 +120,14 @@ class AgentPolicy:
         elif moving:
             self._asked_here = False
         return action
+
+    def _guard_asks(self, observation: Observation) -> bool:
+        """Whether the lap guard asks here (the module docstring says when and why)."""
+        guard = self.guard
+        if not guard.moves or self._idle_moves < guard.moves:
+            return False
+        best = observation["image"][..., 4].max()  # the best detection's confidence, x 255
+        return not self._boxed or best < 255 * guard.confidence
 
 
 __all__ = ["AgentPolicy", "observation_tensors"]

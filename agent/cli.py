@@ -75,6 +75,7 @@ EVAL_FLAGS = (
     "detector",
     "checkpoint",
     "lap_moves",
+    "lap_confidence",
     "starts",
     "max_steps",
     "workers",

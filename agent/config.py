@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from agent.idle import LAP_MOVES
+from agent.idle import LapGuard
 from agent.policies import BASELINES, make_policy
 from orbit.geometry import OrbitConfig
 from scenes.seeds import EPISODE_SEED_STRIDE, SEED_OFFSET
@@ -95,9 +95,10 @@ class EvalConfig:
     """Trainee detector, as in :class:`EnvConfig`."""
     checkpoint: str | None = None
     """Weights of the learned agent; required when ``"agent"`` is among the strategies."""
-    lap_moves: int = LAP_MOVES
-    """The agent's lap guard: it asks after this many moves in a row with nothing tracked
-    (``agent.agent_policy``; 0: the network alone, as trained)."""
+    lap_moves: int = LapGuard.moves
+    """The agent's lap guard, as ``LapGuard.moves`` (0: the network alone, as trained)."""
+    lap_confidence: float = LapGuard.confidence
+    """The agent's lap guard, as ``LapGuard.confidence``."""
     workers: int = 1
     """Processes running (strategy, episode) jobs; 1 runs everything in this process."""
     scenes: tuple[str, ...] = ()
@@ -115,6 +116,8 @@ class EvalConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lap_moves < 0:
             raise ValueError(f"lap_moves must be >= 0, got {self.lap_moves}")
+        if not 0.0 <= self.lap_confidence <= 1.0:
+            raise ValueError(f"lap_confidence must be in [0, 1], got {self.lap_confidence}")
         if not self.strategies:
             raise ValueError("strategies must not be empty")
         if len(set(self.strategies)) != len(self.strategies):
@@ -130,6 +133,10 @@ class EvalConfig:
         if self.max_steps < self.budget:
             raise ValueError(f"max_steps ({self.max_steps}) must be >= budget ({self.budget})")
         object.__setattr__(self, "props", tuple(int(v) for v in self.props))
+
+    def lap_guard(self) -> LapGuard:
+        """The learned agent's lap guard."""
+        return LapGuard(moves=self.lap_moves, confidence=self.lap_confidence)
 
     def env_config(self) -> EnvConfig:
         """The environment every episode runs in (raises ValueError on a bad scene range)."""

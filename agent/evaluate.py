@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from agent.config import ClusterConfig, EvalConfig
 from agent.env import OrbitEnv
+from agent.idle import LapGuard
 from agent.intervals import padded_curves
 from agent.oracle import OraclePolicy
 from agent.policies import Policy, make_policy
@@ -128,13 +129,13 @@ def check_scenes(scenes: tuple[str, ...], n_views: int, size: int = 128) -> dict
 
 
 def build_policy(
-    name: str, env: OrbitEnv, checkpoint: str | None = None, lap_moves: int | None = None
+    name: str, env: OrbitEnv, checkpoint: str | None = None, guard: LapGuard | None = None
 ) -> Policy:
     """A fresh policy for one episode; ``"agent"`` loads the learned agent from ``checkpoint``
-    (with its lap guard after ``lap_moves``), and the oracle looks ahead in ``env``."""
+    (with the lap ``guard``), and the oracle looks ahead in ``env``."""
     if name == "oracle":
         return OraclePolicy(env)
-    return make_policy(name, checkpoint=checkpoint, lap_moves=lap_moves)
+    return make_policy(name, checkpoint=checkpoint, guard=guard)
 
 
 def run_episode(
@@ -219,6 +220,10 @@ def add_imp_vs_random(strategies: dict[str, dict[str, Any]]) -> None:
         summary["imp_vs_random"] = None if itb is None or not base else float(itb / base)
 
 
+AGENT_ONLY: dict[str, Any] = {"lap_moves": 0, "lap_confidence": 0.0}
+"""EvalConfig fields that change the learned agent alone, with the value of evaluations made
+before they existed (no lap guard): a merge takes them from the agent's part."""
+
 ADDED_SETTINGS: dict[str, Any] = {"props": [0, 0]}
 """EvalConfig fields added after evaluations were made, with the value those had (as
 ``results.json`` spells it): an evaluation made before one was added still merges."""
@@ -233,12 +238,12 @@ def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
         raise ValueError("nothing to merge")
 
     def settings(results: dict[str, Any]) -> dict[str, Any]:
-        ignored = ("strategies", "checkpoint", "lap_moves", "workers")
+        ignored = ("strategies", "checkpoint", "workers", *AGENT_ONLY)
         config = {**ADDED_SETTINGS, **results["config"]}
         return {k: v for k, v in config.items() if k not in ignored}
 
     first, strategies = parts[0], {}
-    checkpoint, lap_moves = first["config"].get("checkpoint"), first["config"].get("lap_moves", 0)
+    agent_settings = {"checkpoint": first["config"].get("checkpoint")}
     expected = settings(first)
     for k, part in enumerate(parts):
         if part.get("plan") != first.get("plan") or settings(part) != expected:
@@ -250,12 +255,10 @@ def merge_results(parts: list[dict[str, Any]]) -> dict[str, Any]:
                 raise ValueError(f"strategy {name} is in more than one evaluation")
             strategies[name] = summary
         if "agent" in part["strategies"]:  # the agent's settings are those of its part
-            checkpoint = part["config"].get("checkpoint")
-            lap_moves = part["config"].get("lap_moves", 0)  # evaluations before the guard: 0
+            agent_settings = {"checkpoint": part["config"].get("checkpoint")}
+            agent_settings |= {k: part["config"].get(k, v) for k, v in AGENT_ONLY.items()}
     add_imp_vs_random(strategies)
-    config = dict(
-        first["config"], strategies=list(strategies), checkpoint=checkpoint, lap_moves=lap_moves
-    )
+    config = dict(first["config"], strategies=list(strategies), **agent_settings)
     return {"config": config, "plan": first.get("plan"), "strategies": strategies}
 
 
@@ -275,7 +278,7 @@ class EpisodeRunner:
             cfg = self.env.config
             self.spaces.update(check_scenes((item.scene,), cfg.orbit.n_views, cfg.scene.image_size))
         policy = build_policy(
-            strategy, self.env, self.config.checkpoint, lap_moves=self.config.lap_moves
+            strategy, self.env, self.config.checkpoint, guard=self.config.lap_guard()
         )
         return run_episode(strategy, self.env, policy, item, self.spaces)
 

@@ -20,11 +20,26 @@ from dataclasses import dataclass
 
 from agent.steps import LEFT, RIGHT, STAY
 
-LAP_MOVES = 30
-"""Default of the learned agent's lap guard (``agent.agent_policy.AgentPolicy.lap_moves``):
-moves in a row with nothing tracked, before any box, after which it asks. One lap of the
-paper's 30-view orbit, after which every view has been seen. Unlike the idle pattern below, a
-lap in one direction before any box ends with an ask, not with the orbit."""
+
+@dataclass(frozen=True)
+class LapGuard:
+    """When the learned agent asks although its network would not
+    (:class:`agent.agent_policy.AgentPolicy`; why: its module docstring). Unlike the idle
+    pattern below, a lap of moves with nothing tracked ends with an ask, not with the orbit."""
+
+    moves: int = 30
+    """Moves in a row with nothing tracked after which the guard may ask (0: never, the
+    network alone, as in training). One lap of the paper's 30-view orbit: every view seen."""
+    confidence: float = 0.0
+    """After a box, the guard asks only at a view where the detector's best confidence is below
+    this (0: never after a box; 0.5 raised P at drone scale and on seed 1 but cost half the
+    ITB on the validation sets). Before any box it asks wherever it is."""
+
+    def __post_init__(self) -> None:
+        if self.moves < 0:
+            raise ValueError(f"lap moves must be >= 0, got {self.moves}")
+        if not 0.0 <= self.confidence <= 1.0:
+            raise ValueError(f"lap confidence must be in [0, 1], got {self.confidence}")
 
 
 @dataclass(frozen=True)
@@ -83,4 +98,4 @@ def idle_point(
     return None
 
 
-__all__ = ["LAP_MOVES", "IdleConfig", "IdleWatch", "idle_point"]
+__all__ = ["IdleConfig", "IdleWatch", "LapGuard", "idle_point"]

@@ -37,6 +37,7 @@ from typing import Any, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
+from agent.idle import LapGuard
 from agent.observation import Observation
 from agent.steps import LEFT, REQUEST, RIGHT, STAY
 from trainee.boxes import iou
@@ -287,11 +288,11 @@ def _agent_network(path: str) -> Any:
     return AgentPolicy.from_checkpoint(path).network
 
 
-def make_policy(name: str, checkpoint: str | None = None, lap_moves: int | None = None) -> Policy:
+def make_policy(name: str, checkpoint: str | None = None, guard: LapGuard | None = None) -> Policy:
     """A policy by strategy name: random, orbit, jumpN, histT, askAstayKgapG, uncertainty,
     disagreeT, or agent (the learned agent, from ``checkpoint`` or the shipped weights, with
-    its lap guard after ``lap_moves``, None: the default). The oracle looks ahead in the
-    environment, which builds it (:func:`agent.evaluate.build_policy`)."""
+    the lap ``guard``, None: the default). The oracle looks ahead in the environment, which
+    builds it (:func:`agent.evaluate.build_policy`)."""
     if name == "agent":
         from agent.agent_policy import AgentPolicy
 
@@ -299,10 +300,7 @@ def make_policy(name: str, checkpoint: str | None = None, lap_moves: int | None 
         if not path.is_file():
             hint = "" if checkpoint else " (no trained agent ships yet: pass --checkpoint)"
             raise ValueError(f"agent checkpoint {path} not found{hint}")
-        network = _agent_network(str(path.resolve()))
-        if lap_moves is None:
-            return AgentPolicy(network)
-        return AgentPolicy(network, lap_moves=lap_moves)
+        return AgentPolicy(_agent_network(str(path.resolve())), guard=guard)
     if name == "random":
         return RandomPolicy()
     if name == "orbit":

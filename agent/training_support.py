@@ -20,6 +20,7 @@ from agent.agent_policy import AgentPolicy
 from agent.checkpoint import FORMAT, CheckpointError, rng_state, weights_copy
 from agent.dqn import QNetwork
 from agent.env import OrbitEnv, reward
+from agent.idle import LapGuard
 from agent.replay import SequenceReplay
 
 if TYPE_CHECKING:
@@ -229,7 +230,7 @@ class Evaluator:
 
         episodes = [
             # The network alone (no lap guard): what training learnt, as it learnt it.
-            run_episode("agent", self.env, AgentPolicy(network, lap_moves=0), item)
+            run_episode("agent", self.env, AgentPolicy(network, guard=LapGuard(moves=0)), item)
             for item in self.plan
         ]
         summary = summarize(episodes, self.eval_config.budget)

@@ -657,10 +657,14 @@ def test_the_policy_never_asks_twice_at_a_view_without_moving() -> None:
 
 
 @pytest.mark.slow
-def test_the_lap_guard_asks_after_a_lap_of_moves_with_nothing_tracked() -> None:
+@pytest.mark.parametrize("confidence", [0.0, 0.5, 1.0])
+def test_the_lap_guard_asks_after_a_lap_of_moves_with_nothing_tracked(confidence: float) -> None:
     # A network that always values moving right highest, then asking, in the real environment:
-    # alone it circles and never asks; with the guard it asks after `lap` moves in a row with
-    # nothing tracked until a box comes, and at no other time.
+    # alone it circles and never asks. With the guard it asks after `lap` moves in a row with
+    # nothing tracked: anywhere until a box comes, then only where the best detection is below
+    # `confidence` (0: never again; 1: at any view), and at no other time.
+    from agent.idle import LapGuard
+
     torch.manual_seed(0)
     circler = QNetwork(lstm_hidden=16).eval()
     with torch.no_grad():
@@ -669,30 +673,33 @@ def test_the_lap_guard_asks_after_a_lap_of_moves_with_nothing_tracked() -> None:
     env = OrbitEnv(EnvConfig(budget=40, max_steps=80))
     lap = 6
 
-    def run(policy: AgentPolicy) -> tuple[list[int], list[bool]]:
+    def run(policy: AgentPolicy) -> tuple[list[int], list[bool], list[float]]:
         obs, _ = env.reset(seed=1, options={"scene_seed": 77, "n_obs": (12, 12)})
         policy.reset(seed=1)
-        done, tracked = False, []
+        done, tracked, best = False, [], []
         while not done:
             tracked.append(bool(obs["image"][..., 3].any()))
+            best.append(obs["image"][..., 4].max() / 255)
             obs, _, terminated, truncated, _info = env.step(policy.act(obs))
             done = terminated or truncated
-        return list(env.actions), tracked
+        return list(env.actions), tracked, best
 
-    alone, _ = run(AgentPolicy(circler, lap_moves=0))
+    alone, _, _ = run(AgentPolicy(circler, guard=LapGuard(moves=0)))
     assert REQUEST not in alone and set(alone) == {RIGHT}
-    actions, tracked = run(AgentPolicy(circler, lap_moves=lap))
+    actions, tracked, best = run(AgentPolicy(circler, guard=LapGuard(lap, confidence)))
     asks = [i for i, a in enumerate(actions) if a == REQUEST]
     assert asks and asks[0] == lap
     boxed_at = tracked.index(True)  # the test needs an answered ask and idle laps after it
     assert sum(not t for t in tracked[boxed_at:]) > lap
+    assert (max(asks) > boxed_at) == (confidence == 1.0) or confidence == 0.5
     idle, boxed = 0, False  # moves in a row chosen with nothing tracked; a box came
-    for action, was_tracked in zip(actions, tracked, strict=True):
+    for action, was_tracked, here in zip(actions, tracked, best, strict=True):
         boxed |= was_tracked
-        assert (action == REQUEST) == (idle >= lap and not boxed)
+        assert (action == REQUEST) == (idle >= lap and (not boxed or here < confidence))
         idle = idle + 1 if action == RIGHT and not was_tracked else 0
-    with pytest.raises(ValueError, match="lap_moves"):
-        AgentPolicy(circler, lap_moves=-1)
+    for bad in ({"moves": -1}, {"confidence": 1.5}):
+        with pytest.raises(ValueError, match="lap"):
+            LapGuard(**bad)
 
 
 @pytest.mark.slow

@@ -292,13 +292,17 @@ def test_an_evaluation_made_before_props_existed_still_merges() -> None:
 
 def test_a_merge_keeps_the_lap_guard_of_the_agent_s_part() -> None:
     """The guard changes only the agent: baselines merge with an agent run with or without it,
-    and the merged settings say which the agent had (0 for evaluations from before it)."""
+    and the merged settings say which the agent had (none for evaluations from before it)."""
     from agent.evaluate import merge_results
 
-    baselines = part("orbit", lap_moves=30)
-    assert merge_results([baselines, part("agent", lap_moves=0)])["config"]["lap_moves"] == 0
-    assert merge_results([part("agent", lap_moves=12), baselines])["config"]["lap_moves"] == 12
-    assert merge_results([baselines, part("agent")])["config"]["lap_moves"] == 0
+    def guard(results: dict) -> tuple:
+        return results["config"]["lap_moves"], results["config"]["lap_confidence"]
+
+    baselines = part("orbit", lap_moves=30, lap_confidence=0.5)
+    assert guard(merge_results([baselines, part("agent", lap_moves=0)])) == (0, 0.0)
+    gated = part("agent", lap_moves=12, lap_confidence=0.25)
+    assert guard(merge_results([gated, baselines])) == (12, 0.25)
+    assert guard(merge_results([baselines, part("agent")])) == (0, 0.0)
 
 
 def test_default_strategies_are_the_baselines() -> None:
