@@ -19,8 +19,8 @@ began: run X2's network did that in one test episode of 60 (P_T = P_0). After a 
 can also ask after each idle lap at a view where the detector's best confidence is below
 ``LapGuard.confidence`` (off by default): one box is sometimes not enough and the network
 circles to the end of the budget (the drone-scale ring at T = 240: P 0.73-0.85 with one box),
-but on the validation sets those asks cost half the ITB for little P. The numbers are in
-``docs/experiments/2026-12-24-lap-guard.md``.
+but on the validation sets those asks cost 29-36% of the ITB for 0.003-0.023 of P. The
+numbers are in ``docs/experiments/2026-12-24-lap-guard.md``.
 """
 
 from __future__ import annotations

@@ -32,8 +32,9 @@ class LapGuard:
     network alone, as in training). One lap of the paper's 30-view orbit: every view seen."""
     confidence: float = 0.0
     """After a box, the guard asks only at a view where the detector's best confidence is below
-    this (0: never after a box; 0.5 raised P at drone scale and on seed 1 but cost half the
-    ITB on the validation sets). Before any box it asks wherever it is."""
+    this (0: never after a box; 0.5 raised P at drone scale and on seed 1, but on the
+    validation sets it cost 29-36% of the ITB for 0.003-0.023 of P). Before any box it asks
+    wherever it is."""
 
     def __post_init__(self) -> None:
         if self.moves < 0:
