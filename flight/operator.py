@@ -55,8 +55,8 @@ from trainee.detector import Detections
 
 log = logging.getLogger(__name__)
 
-"""Nagle's algorithm adds ~40 ms each way to small MQTT packets on loopback; turn it off."""
 EXCERPT_CHARS = 160
+"""Characters of a rejected reply kept in the log."""
 REJECTED_SAMPLES = 100
 """Rejected replies kept (and logged at WARNING) in full; later ones are only counted, so a
 flood of hostile messages costs neither memory nor log space."""
