@@ -114,10 +114,7 @@ class EvalConfig:
         for name in ("episodes", "budget", "workers", "starts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.lap_moves < 0:
-            raise ValueError(f"lap_moves must be >= 0, got {self.lap_moves}")
-        if not 0.0 <= self.lap_confidence <= 1.0:
-            raise ValueError(f"lap_confidence must be in [0, 1], got {self.lap_confidence}")
+        self.lap_guard()  # ValueError naming lap_moves or lap_confidence
         if not self.strategies:
             raise ValueError("strategies must not be empty")
         if len(set(self.strategies)) != len(self.strategies):

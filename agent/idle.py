@@ -37,10 +37,11 @@ class LapGuard:
     wherever it is."""
 
     def __post_init__(self) -> None:
+        # Named as EvalConfig and the command line name them, so the message points at a flag.
         if self.moves < 0:
-            raise ValueError(f"lap moves must be >= 0, got {self.moves}")
+            raise ValueError(f"lap_moves must be >= 0, got {self.moves}")
         if not 0.0 <= self.confidence <= 1.0:
-            raise ValueError(f"lap confidence must be in [0, 1], got {self.confidence}")
+            raise ValueError(f"lap_confidence must be in [0, 1], got {self.confidence}")
 
 
 @dataclass(frozen=True)

@@ -691,7 +691,8 @@ def test_the_lap_guard_asks_after_a_lap_of_moves_with_nothing_tracked(confidence
     assert asks and asks[0] == lap
     boxed_at = tracked.index(True)  # the test needs an answered ask and idle laps after it
     assert sum(not t for t in tracked[boxed_at:]) > lap
-    assert (max(asks) > boxed_at) == (confidence == 1.0) or confidence == 0.5
+    if confidence in (0.0, 1.0):  # never again after the box, or after every idle lap
+        assert (max(asks) > boxed_at) == (confidence == 1.0)
     idle, boxed = 0, False  # moves in a row chosen with nothing tracked; a box came
     for action, was_tracked, here in zip(actions, tracked, best, strict=True):
         boxed |= was_tracked
