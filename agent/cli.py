@@ -76,6 +76,7 @@ EVAL_FLAGS = (
     "checkpoint",
     "lap_moves",
     "lap_confidence",
+    "part_check",
     "starts",
     "max_steps",
     "workers",

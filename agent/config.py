@@ -9,6 +9,7 @@ its flags from them (:mod:`orbit.cli_args`) and ``--help`` stays instant.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -99,6 +100,10 @@ class EvalConfig:
     """The agent's lap guard, as ``LapGuard.moves`` (0: the network alone, as trained)."""
     lap_confidence: float = LapGuard.confidence
     """The agent's lap guard, as ``LapGuard.confidence``."""
+    part_check: bool = True
+    """The tracker's part check (``TrackerConfig.part_max_scale``): a tracked box well inside
+    a much larger confident detection ends the track. Off: the trainee of the tables made
+    before 2026-12-24."""
     workers: int = 1
     """Processes running (strategy, episode) jobs; 1 runs everything in this process."""
     scenes: tuple[str, ...] = ()
@@ -145,8 +150,13 @@ class EvalConfig:
             style=self.style,
             texture_dir=self.texture_dir,
         )
+        tracker = TrackerConfig() if self.part_check else TrackerConfig(part_max_scale=math.inf)
         return EnvConfig(
-            scene=scene, budget=self.budget, max_steps=self.max_steps, detector=self.detector
+            scene=scene,
+            budget=self.budget,
+            max_steps=self.max_steps,
+            detector=self.detector,
+            tracker=tracker,
         )
 
 

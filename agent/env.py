@@ -167,11 +167,11 @@ class OrbitEnv(gym.Env):
             self.rules.answer(plan.view, self.space.views[plan.view], self.space.box(plan.view))
         elif plan.box is not None:
             self.rules.train(plan.view, plan.box)
-        info = self.rules.finish(plan, self.space.views[plan.next_view])
-
         previous = self.ap
-        if info.trained:
+        if self.rules.trained:
             self._evaluate()
+        current = self.detections[plan.next_view]
+        info = self.rules.finish(plan, self.space.views[plan.next_view], current)
         self.actions.append(plan.action)
         if info.timed:
             self.P.append(self.ap)

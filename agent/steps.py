@@ -9,8 +9,10 @@ Each step the policy chooses one of four actions on the orbit:
    tracked before the move, the view being left is trained on during the transit.
 
 After every action the tracker is updated on the (new) current view; when it fails the tracked
-box is gone. A stay with nothing tracked trains nothing and costs no time: it does not count
-towards the time budget.
+box is gone. Before the policy sees the state, the track is vetted against the detector's
+detections on that view (:meth:`StepRules.vet`): a tracked box well inside a much larger
+confident detection is a part of the subject and ends the track. A stay with nothing tracked
+trains nothing and costs no time: it does not count towards the time budget.
 
 :class:`StepRules` holds the trainee (detector and tracker) and where the episode stands. A
 driver calls :meth:`StepRules.plan` with the action, does what the plan says with its own means
@@ -29,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from orbit.geometry import OrbitConfig
-from trainee.detector import Detector, View
+from trainee.detector import Detections, Detector, View
 from trainee.tracker import Tracker
 
 STAY, REQUEST, LEFT, RIGHT = 0, 1, 2, 3
@@ -99,6 +101,11 @@ class StepRules:
         self.steps = 0
         self._trained = False
 
+    @property
+    def trained(self) -> bool:
+        """Whether a training round has run in the step under way (so detections are stale)."""
+        return self._trained
+
     def plan(self, action: int) -> StepPlan:
         """The plan of ``action`` from the current view (ValueError for a non-action)."""
         if action not in ACTIONS:
@@ -130,12 +137,18 @@ class StepRules:
             self.tracker.init(image, box)
         self.tracked = None if box is None else np.asarray(box, dtype=np.float64)
 
-    def finish(self, plan: StepPlan, image: np.ndarray) -> StepInfo:
+    def finish(
+        self, plan: StepPlan, image: np.ndarray, current: Detections | None = None
+    ) -> StepInfo:
         """End the step at ``plan.next_view``, whose view is ``image``: the tracker follows the
-        box into it, and the clock advances unless the step was a stay that trained nothing."""
+        box into it (vetted against ``current``, the detector's detections there, where the
+        driver has them already), and the clock advances unless the step was a stay that
+        trained nothing."""
         self.view = plan.next_view
         box = self.tracker.update(image)
         self.tracked = None if box is None else np.asarray(box, dtype=np.float64)
+        if current is not None:
+            self.vet(current)
         timed = plan.action != STAY or self._trained
         self.steps += 1
         self.time += timed
@@ -149,6 +162,13 @@ class StepRules:
             time=self.time,
             steps=self.steps,
         )
+
+    def vet(self, current: Detections) -> None:
+        """End the track if the detector's detections on the current view show its box to be a
+        part of the subject (:meth:`trainee.tracker.Tracker.vet`). The flight calls this when
+        it has detected on the new frame, the environment through :meth:`finish`."""
+        if self.tracked is not None and self.tracker.vet(current.boxes, current.scores):
+            self.tracked = None
 
 
 __all__ = [

@@ -225,6 +225,8 @@ class Mission:
         image = crop.view(frame.image)
         with t.phase("detection"):
             dets = (await asyncio.to_thread(self.detector.detect, [image]))[0]
+        self.rules.vet(dets)  # the environment vets at the end of its step: the same state
+        self._prev_tracked = self.rules.tracked
         shown = dets.above(DETECTION_THRESHOLD)
         if channel is not None:  # for the operator console; best effort, never raises
             done = {"interactions": self.requests, "training_rounds": self.training_rounds}

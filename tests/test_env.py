@@ -1,5 +1,8 @@
 """The curiosity environment: Algorithm 1's semantics, the time budget, the reward."""
 
+import math
+from dataclasses import replace
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ from agent.steps import LEFT, REQUEST, RIGHT, STAY
 from orbit.geometry import OrbitConfig
 from trainee.detector import Detections
 from trainee.fast import CenterNetDetector
+from trainee.tracker import TrackerConfig
 
 
 class RecordingDetector(CenterNetDetector):
@@ -96,6 +100,27 @@ def test_confidence_and_track_age_follow_the_detector_and_the_track(env: OrbitEn
         obs, *_ = env.step(RIGHT)
         expected = k / limit if env.tracked is not None else 1.0  # ends at 1 with the track
         assert obs["track_age"][0] == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("check", [True, False])
+def test_a_track_from_a_half_hidden_view_ends_where_the_detector_sees_the_whole_subject(
+    env: OrbitEnv, check: bool
+) -> None:
+    # Scene 1007 (seed 1's episode whose P fell from 0.99 to 0.03): at view 11 only a 6 px
+    # sliver of the subject shows, at view 10 all 20 px of it. Taught at view 10, the detector
+    # sees it whole there; the operator's sliver, tracked back onto view 10, is a part of it.
+    tracker = TrackerConfig() if check else TrackerConfig(part_max_scale=math.inf)
+    env = OrbitEnv(replace(env.config, tracker=tracker), detector=env.detector)
+    env.reset(seed=3, options={"scene_seed": 1007, "start_view": 10})
+    for action in (REQUEST, REQUEST, REQUEST, LEFT, REQUEST):
+        *_, info = env.step(action)
+    sliver = env.space.box(11)
+    assert info["view"] == 11 and sliver[2] - sliver[0] < 0.5 * np.ptp(env.space.box(10)[::2])
+    assert info["tracked_box"] is not None
+    *_, info = env.step(RIGHT)  # trains on the sliver at view 11, then tracks it to view 10
+    assert info["view"] == 10 and env.detections[10].scores[0] >= 0.5
+    assert (info["tracked_box"] is None) == check and (env.tracked is None) == check
+    assert ("a part of the subject" in str(env.tracker.failure)) == check
 
 
 def test_coverage_follows_the_views_trained_with_a_box(env: OrbitEnv) -> None:

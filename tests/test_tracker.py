@@ -226,6 +226,9 @@ def test_rejects_bad_views() -> None:
         {"min_appearance": 1.5},
         {"max_scale_step": 0.9},
         {"max_scale_step": 2.0, "max_scale_total": 1.5},
+        {"part_min_score": 1.5},
+        {"part_cover": 0.0},
+        {"part_max_scale": 0.5},
     ],
 )
 def test_config_validation(config: dict[str, object]) -> None:
@@ -376,3 +379,39 @@ def test_a_reused_nano_tracker_matches_a_fresh_one(orbit: tuple[np.ndarray, np.n
         assert (a is None) == (b is None)
         if a is not None and b is not None:
             np.testing.assert_allclose(a, b)
+
+
+def test_vet_ends_a_track_on_a_part_of_a_detected_subject(
+    ring: tuple[np.ndarray, np.ndarray],
+) -> None:
+    # The hazard it guards against: the operator boxes the visible part of a half-hidden
+    # subject, and the tracker carries that small box onto views where the subject is whole.
+    # The shipped detector sees the whole dinosaur on the ring's next view.
+    from trainee.factory import make_detector
+
+    views, boxes = ring
+    detector = make_detector("fast")
+    detector.reset(seed=0)
+    detector.prepare(views[:2])
+    seen = detector.detect([1])[0]
+    assert len(seen) and seen.scores[0] >= 0.5 and iou(seen.boxes[0], boxes[1]) > 0.5
+    x0, y0, x1, y1 = boxes[0]
+    part = np.array([(x0 + x1) / 2, (y0 + y1) / 2, x1, y1])  # the lower right quarter
+    for box, ends in ((part, True), (boxes[0], False)):
+        tracker = Tracker()
+        tracker.init(views[0], box)
+        assert tracker.update(views[1]) is not None, tracker.failure
+        reason = tracker.vet(seen.boxes, seen.scores)
+        assert (reason is not None) == ends and tracker.active != ends
+        if ends:
+            assert tracker.failure == reason and "a part of the subject" in reason
+            assert tracker.update(views[1]) is None  # ended like any failed track
+    # An unsure detection, or the check turned off, leaves the part's track alone.
+    for config, scores in (
+        (TrackerConfig(), seen.scores * 0 + 0.4),
+        (TrackerConfig(part_max_scale=math.inf), seen.scores),
+    ):
+        tracker = Tracker(config)
+        tracker.init(views[0], part)
+        assert tracker.update(views[1]) is not None
+        assert tracker.vet(seen.boxes, scores) is None and tracker.active

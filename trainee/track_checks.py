@@ -103,3 +103,33 @@ def shape_change(
         if ratio(a, a0) > limit:
             return f"box aspect changed {ratio(a, a0):.2f}x {label} (limit {limit})"
     return None
+
+
+def part_of_detection(
+    box: Box, boxes: np.ndarray, scores: np.ndarray, min_score: float, cover: float, scale: float
+) -> str | None:
+    """Why ``box`` looks like a part of a detected subject (None: it does not).
+
+    It does when a detection scoring at least ``min_score`` covers at least ``cover`` of its
+    area and is more than ``scale`` times its scale.
+    """
+    if not math.isfinite(scale) or len(scores) == 0:
+        return None
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    keep = np.asarray(scores) >= min_score
+    if not keep.any():
+        return None
+    boxes = boxes[keep]
+    area = max(float((box[2] - box[0]) * (box[3] - box[1])), 1e-9)
+    inter_w = np.clip(np.minimum(boxes[:, 2], box[2]) - np.maximum(boxes[:, 0], box[0]), 0, None)
+    inter_h = np.clip(np.minimum(boxes[:, 3], box[3]) - np.maximum(boxes[:, 1], box[1]), 0, None)
+    covered = inter_w * inter_h / area
+    grown = np.sqrt((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]) / area)
+    hit = (covered >= cover) & (grown > scale)
+    if not hit.any():
+        return None
+    i = int(np.flatnonzero(hit)[0])
+    return (
+        f"box is {covered[i]:.0%} inside a detection {grown[i]:.1f}x its scale "
+        f"(a part of the subject; limit {scale})"
+    )

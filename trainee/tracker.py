@@ -134,6 +134,20 @@ class TrackerConfig:
     max_scale_total: float = 2.0
     """Largest change of scale or aspect since the operator's box, as a ratio (a lap of the
     orbit turns a car from side-on to end-on: about 2x in aspect)."""
+    part_min_score: float = 0.5
+    """:meth:`Tracker.vet`: a detection at least this confident may end the track as a part of
+    the subject (below it the detector's opinion counts for nothing)."""
+    part_max_scale: float = 1.5
+    """:meth:`Tracker.vet`: the track ends where a confident detection covers most of the
+    tracked box (``part_cover``) and is more than this many times its scale (square root of
+    area). That is a box the operator drew round the visible part of a half-hidden subject,
+    carried onto views where the whole subject shows: trained on, it teaches the detector the
+    part (a measured case: 6 px boxes on a 20 px subject took P from 0.99 to 0.03 in two
+    rounds). ``inf`` turns the check off."""
+    part_cover: float = 0.6
+    """:meth:`Tracker.vet`: the share of the tracked box's area a detection must cover. Not 1:
+    a detector's box is loose at the subject's edges, where a visible part often lies (on the
+    real ring the base model's box leaves out a third of the dinosaur's upper left quarter)."""
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -162,6 +176,10 @@ class TrackerConfig:
             raise ValueError(f"min_appearance must be in [-1, 1], got {self.min_appearance}")
         if not 1.0 <= self.max_scale_step <= self.max_scale_total:
             raise ValueError("need 1 <= max_scale_step <= max_scale_total")
+        if not 0.0 <= self.part_min_score <= 1.0 or not 0.0 < self.part_cover <= 1.0:
+            raise ValueError("need part_min_score in [0, 1] and part_cover in (0, 1]")
+        if not self.part_max_scale >= 1.0:
+            raise ValueError(f"part_max_scale must be >= 1, got {self.part_max_scale}")
 
 
 class _Backend(Protocol):
@@ -372,6 +390,24 @@ class Tracker:
             return self._fail(reason)
         self._box = new
         return np.clip(new, 0.0, [w, h, w, h])
+
+    def vet(self, boxes: np.ndarray, scores: np.ndarray) -> str | None:
+        """End the track if the detector confidently sees much more of the subject than the
+        tracked box holds (see :attr:`TrackerConfig.part_max_scale`); returns why, or None.
+
+        ``boxes`` (K, 4) and ``scores`` (K,) are the detector's on the view the track is on.
+        The tracker cannot tell this case itself: the part it follows stays alike from view to
+        view while the rest of the subject comes out from behind the occluder.
+        """
+        if self._box is None:
+            return None
+        cfg = self.config
+        reason = track_checks.part_of_detection(
+            self.box, boxes, scores, cfg.part_min_score, cfg.part_cover, cfg.part_max_scale
+        )
+        if reason is not None:
+            self._fail(reason)
+        return reason
 
     def _moved(self, rect: np.ndarray, scales: bool) -> Box:
         """The operator's float box moved by the backend's centre shift and scaled by its size
