@@ -225,6 +225,7 @@ TRAIN_FLAGS = (
     "checkpoint_every",
     "threads",
     "detector",
+    "part_check",
     "fixed_scene",
 )
 """The TrainConfig fields ``curiosity train`` takes as flags. A flag not given keeps the stored

@@ -25,6 +25,11 @@ AGENT = "agent"
 """Strategy name of the learned curiosity agent (needs ``checkpoint``)."""
 
 
+def tracker_config(part_check: bool) -> TrackerConfig:
+    """The trainee's tracker with its part check on (the default) or off."""
+    return TrackerConfig() if part_check else TrackerConfig(part_max_scale=math.inf)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """One episode's rules; the defaults are the paper's."""
@@ -150,13 +155,12 @@ class EvalConfig:
             style=self.style,
             texture_dir=self.texture_dir,
         )
-        tracker = TrackerConfig() if self.part_check else TrackerConfig(part_max_scale=math.inf)
         return EnvConfig(
             scene=scene,
             budget=self.budget,
             max_steps=self.max_steps,
             detector=self.detector,
-            tracker=tracker,
+            tracker=tracker_config(self.part_check),
         )
 
 
@@ -270,6 +274,9 @@ class TrainConfig:
     trained (0: the paper's reward)."""
     detector: str = "fast"
     """Trainee detector (see EnvConfig)."""
+    part_check: bool = True
+    """The tracker's part check, as ``EvalConfig.part_check`` (runs stored before it existed
+    resume without it, as they were trained)."""
     fixed_scene: int | None = None
     """Scene seed to train on in every episode, rendered once with ``curriculum[0]`` obstacles
     (tests, debugging); None: a fresh scene each episode."""
@@ -366,6 +373,7 @@ class TrainConfig:
             w_p=self.w_p,
             return_cost=self.return_cost,
             detector=self.detector,
+            tracker=tracker_config(self.part_check),
         )
 
 

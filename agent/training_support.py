@@ -35,6 +35,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "trainee_input": False,
     "asked_input": False,
     "return_cost": 0.0,
+    "part_check": False,
     "budgets": (),
     "guides": (),
     "guide_fraction": 0.0,

@@ -279,15 +279,20 @@ def part(name: str, **config: object) -> dict:
     return {"config": {"budget": 100, **config}, "plan": [1], "strategies": {name: summary}}
 
 
-def test_an_evaluation_made_before_props_existed_still_merges() -> None:
+@pytest.mark.parametrize(
+    ("name", "then", "now"), [("props", [0, 0], [1, 3]), ("part_check", False, True)]
+)
+def test_an_evaluation_made_before_a_setting_existed_still_merges(
+    name: str, then: object, now: object
+) -> None:
     """Baselines evaluated once are merged with agents evaluated later; a setting added in
     between takes the value the older evaluation had, and only a real difference refuses."""
     from agent.evaluate import merge_results
 
-    old, new = part("orbit"), part("agent", props=[0, 0])
+    old, new = part("orbit"), part("agent", **{name: then})
     assert set(merge_results([old, new])["strategies"]) == {"orbit", "agent"}
-    with pytest.raises(ValueError, match="props"):
-        merge_results([old, part("agent", props=[1, 3])])
+    with pytest.raises(ValueError, match=name):
+        merge_results([old, part("agent", **{name: now})])
 
 
 def test_a_merge_keeps_the_lap_guard_of_the_agent_s_part() -> None:
