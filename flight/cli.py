@@ -30,7 +30,14 @@ from flight.vehicle_args import (
     sitl_start_failed,
     vehicle_configs,
 )
-from orbit.cli_args import add_config_flags, config_error, given_values, host_port, positive_int
+from orbit.cli_args import (
+    add_config_flags,
+    config_error,
+    given_values,
+    host_port,
+    non_negative_int,
+    positive_int,
+)
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +45,8 @@ MISSION_FLAGS = {
     "steps": "--steps",
     "policy": "--policy",
     "checkpoint": "--checkpoint",
+    "lap_moves": "--lap-moves",
+    "lap_confidence": "--lap-confidence",
     "detector": "--detector",
     "frame_timeout_s": "--frame-timeout",
 }
@@ -90,7 +99,8 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
         help="serve the operator console on 127.0.0.1:PORT (with --sitl the simulated "
         "operator is then silent: you answer)",
     )
-    add_config_flags(p, MissionConfig, MISSION_FLAGS, {"steps": positive_int}, MISSION_FLAGS)
+    types = {"steps": positive_int, "lap_moves": non_negative_int}
+    add_config_flags(p, MissionConfig, MISSION_FLAGS, types, MISSION_FLAGS)
     p.add_argument(
         "--stop-when-idle",
         type=int,

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agent.idle import IdleConfig
+from agent.idle import IdleConfig, LapGuard
 from flight.geofence import Geofence
 from flight.preflight import MountConfig
 from flight.vehicle_link import LinkConfig
@@ -41,6 +41,13 @@ class MissionConfig:
     """Who chooses each action: agent, orbit, jumpN, random, histT or uncertainty."""
     checkpoint: str | None = None
     """The agent's checkpoint file; none means the shipped agent."""
+    lap_moves: int = LapGuard.moves
+    """The learned agent's lap guard, as ``LapGuard.moves``: before any box it asks once it
+    has moved this many times in a row with nothing tracked (0: never). A default flight of 12
+    steps is too short for it to fire."""
+    lap_confidence: float = LapGuard.confidence
+    """The learned agent's lap guard, as ``LapGuard.confidence``: after a box, it asks after
+    an idle lap only where the detector's best confidence is below this (0: never)."""
     detector: str = "fast"
     """The onboard trainee: fast, naive or ssd300."""
     start_view: int = 0
@@ -72,6 +79,11 @@ class MissionConfig:
         if not (math.isfinite(self.frame_timeout_s) and self.frame_timeout_s > 0):
             raise ValueError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
         self.mount.check(self.orbit.gimbal_pitch_deg)
+        self.lap_guard()  # ValueError naming lap_moves or lap_confidence
+
+    def lap_guard(self) -> LapGuard:
+        """The learned agent's lap guard."""
+        return LapGuard(moves=self.lap_moves, confidence=self.lap_confidence)
 
 
 @dataclass(frozen=True)

@@ -70,7 +70,9 @@ class Mission:
         self.config = config
         if config.policy == "oracle":
             raise ValueError("the oracle policy needs the simulator's future views: not in flight")
-        self.policy = make_policy(config.policy, checkpoint=config.checkpoint)
+        self.policy = make_policy(
+            config.policy, checkpoint=config.checkpoint, guard=config.lap_guard()
+        )
         self.policy.reset(seed=0)
         if config.idle is not None:
             self.idle_config = config.idle

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import pytest
 
-from agent.idle import IdleConfig
+from agent.idle import IdleConfig, LapGuard
 from agent.policies import tracked
 from agent.steps import LEFT, RIGHT
 from curiosity_cli import build_parser, main
@@ -427,6 +427,9 @@ def test_an_idle_policy_ends_the_orbit_early_and_lands(tmp_path: Path, start_sit
     assert Mission(orbit).idle_config.moves == 0
     agent = sitl_mission_config(_args(out, "--policy", "agent"), sitl.info)
     assert Mission(agent).idle_config == IdleConfig()
+    assert Mission(agent).policy.guard == LapGuard()
+    guarded = _args(out, "--policy", "agent", "--lap-moves", "5", "--lap-confidence", "0.5")
+    assert Mission(sitl_mission_config(guarded, sitl.info)).policy.guard == LapGuard(5, 0.5)
     moves = IdleConfig().moves
     args = _args(out, "--steps", "30", "--stop-when-idle", str(moves))
     mission = Mission(sitl_mission_config(args, sitl.info))

@@ -45,6 +45,8 @@ CASES = [
     (["--max-radius", "-1"], "--max-radius"),
     (["--max-altitude", "inf"], "--max-altitude"),
     (["--steps", "0"], "--steps"),
+    (["--lap-moves", "-1"], "--lap-moves"),
+    (["--lap-confidence", "1.5"], "--lap-confidence"),
     (["--frame-timeout", "0"], "--frame-timeout"),
     (["--mqtt", ":99999"], "--mqtt"),
     (["--stop-when-idle", "1"], "--stop-when-idle"),
