@@ -56,11 +56,20 @@ def same_weights(a: Path, b: Path) -> bool:
     return wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def pids_of(title: str) -> set[int]:
-    """Processes whose command line starts with ``title`` (Ray names its actors' processes
-    ``ray::ClassName``)."""
+def pids_of(title: str, session: int) -> set[int]:
+    """Processes in ``session`` whose command line starts with ``title`` (Ray names its
+    actors' processes ``ray::ClassName``). A cluster started by a learner in its own session
+    (:class:`Learner`) keeps its processes there, so another Ray job on the machine, or a
+    finished cluster's actors still exiting, are not counted."""
     out = subprocess.run(["pgrep", "-f", f"^{title}"], capture_output=True, text=True)
-    return {int(p) for p in out.stdout.split()}
+    return {p for p in map(int, out.stdout.split()) if _session_of(p) == session}
+
+
+def _session_of(pid: int) -> int | None:
+    try:
+        return os.getsid(pid)
+    except ProcessLookupError:  # it exited since pgrep listed it
+        return None
 
 
 class Learner:
@@ -144,18 +153,21 @@ def test_distributed_training_learns_and_repeats_itself(tmp_path: Path) -> None:
 def test_a_killed_actor_is_restarted_and_the_run_completes_unchanged(tmp_path: Path) -> None:
     episodes, flags = 8, ["--episodes", "8", *TINY_FLAGS]
     assert main(["train", "--out", str(tmp_path / "a"), *flags, "--ray", "local"]) == 0
-    stale = pids_of("ray::RoundActor")  # a finished cluster's actors may still be exiting
     learner = Learner(tmp_path / "b", *flags)
+
+    def actors() -> set[int]:  # this learner's only, whatever else runs on the machine
+        return pids_of("ray::RoundActor", learner.proc.pid)
+
     try:
         learner.wait_rows(1)
-        before = pids_of("ray::RoundActor") - stale
+        before = actors()
         assert len(before) == 2, before
         victim = min(before)
         os.kill(victim, signal.SIGKILL)
         deadline = time.monotonic() + 60
-        while not (pids_of("ray::RoundActor") - before - stale) and time.monotonic() < deadline:
+        while not (actors() - before) and time.monotonic() < deadline:
             time.sleep(0.1)  # Ray starts a new actor process in its place
-        assert pids_of("ray::RoundActor") - before - stale, "no actor restarted"
+        assert actors() - before, "no actor restarted"
         status, output = learner.finish()
     finally:
         learner.kill_session()
