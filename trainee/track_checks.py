@@ -15,7 +15,7 @@ import math
 import cv2
 import numpy as np
 
-from trainee.boxes import Box
+from trainee.boxes import Box, areas, intersection_matrix
 
 APPEARANCES = ("hist", "hsv", "patch", "none")
 """Appearance descriptors: ``hist`` a hue-saturation histogram (turns, scale changes and uniform
@@ -120,11 +120,9 @@ def part_of_detection(
     if not keep.any():
         return None
     boxes = boxes[keep]
-    area = max(float((box[2] - box[0]) * (box[3] - box[1])), 1e-9)
-    inter_w = np.clip(np.minimum(boxes[:, 2], box[2]) - np.maximum(boxes[:, 0], box[0]), 0, None)
-    inter_h = np.clip(np.minimum(boxes[:, 3], box[3]) - np.maximum(boxes[:, 1], box[1]), 0, None)
-    covered = inter_w * inter_h / area
-    grown = np.sqrt((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]) / area)
+    area = max(float(areas(box)[0]), 1e-9)
+    covered = intersection_matrix(box, boxes)[0] / area
+    grown = np.sqrt(areas(boxes) / area)
     hit = (covered >= cover) & (grown > scale)
     if not hit.any():
         return None
