@@ -1,6 +1,5 @@
 """The curiosity environment: Algorithm 1's semantics, the time budget, the reward."""
 
-import math
 from dataclasses import replace
 
 import gymnasium as gym
@@ -8,14 +7,13 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from agent.config import EnvConfig
+from agent.config import EnvConfig, tracker_config
 from agent.env import ENV_ID, OrbitEnv, reward
 from agent.observation import coverage, draw_state
 from agent.steps import LEFT, REQUEST, RIGHT, STAY
 from orbit.geometry import OrbitConfig
 from trainee.detector import Detections
 from trainee.fast import CenterNetDetector
-from trainee.tracker import TrackerConfig
 
 
 class RecordingDetector(CenterNetDetector):
@@ -109,8 +107,7 @@ def test_a_track_from_a_half_hidden_view_ends_where_the_detector_sees_the_whole_
     # Scene 1007 (seed 1's episode whose P fell from 0.99 to 0.03): at view 11 only a 6 px
     # sliver of the subject shows, at view 10 all 20 px of it. Taught at view 10, the detector
     # sees it whole there; the operator's sliver, tracked back onto view 10, is a part of it.
-    tracker = TrackerConfig() if check else TrackerConfig(part_max_scale=math.inf)
-    env = OrbitEnv(replace(env.config, tracker=tracker), detector=env.detector)
+    env = OrbitEnv(replace(env.config, tracker=tracker_config(check)), detector=env.detector)
     env.reset(seed=3, options={"scene_seed": 1007, "start_view": 10})
     for action in (REQUEST, REQUEST, REQUEST, LEFT, REQUEST):
         *_, info = env.step(action)
