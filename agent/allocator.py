@@ -31,8 +31,9 @@ M_MMAP_THRESHOLD = -3
 
 MMAP_THRESHOLD_MAX = 32 * 1024 * 1024
 """The largest mmap threshold glibc accepts on 64-bit (``HEAP_MAX_SIZE / 2``). Blocks above
-it still come from mmap when the heap has no free block that size; after a few updates the
-heap has one (measured: a median of 0 faults per update)."""
+it still come from mmap when the heap has no free block that size. A learner's heap soon has
+one (measured: a median of 0 faults per update); a process that updates on one fixed batch may
+go on mapping that batch's 38 MB of float images at every update (9,370 pages, seen in CI)."""
 
 NEVER_TRIM = 2**31 - 1
 """The largest trim threshold ``mallopt`` takes (an int, 2 GiB): freed memory at the heap's

@@ -1,8 +1,12 @@
-"""The learner's malloc tuning (agent.allocator): updates that reuse their memory.
+"""The learner's malloc tuning (agent.allocator): freed blocks stay in the heap for reuse.
 
 Each case runs in its own Python process, because the tuning is process-wide and never undone.
-The updates are those of ``docs/experiments/scripts/update_cost.py`` (train's batch shape, the
-widest network), so this also keeps that benchmark working.
+The page faults an update saves depend on the heap's history (glibc adapts its own mmap
+threshold as blocks are freed), so they are a benchmark
+(``docs/experiments/scripts/update_cost.py --learner`` against the plain batch). The tests check
+what the tuning itself does, which is the same every time: a block below the ceiling, freed and
+taken again, comes back from the heap with its pages already in, where plain malloc faults its
+pages in again.
 """
 
 from __future__ import annotations
@@ -16,8 +20,27 @@ import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "docs" / "experiments" / "scripts"
 
+BLOCK = r"""
+import ctypes, json, resource, sys
+from agent.allocator import keep_freed_memory
+
+tuned = keep_freed_memory() if sys.argv[1] == "tuned" else False
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+size = 20 * 1024 * 1024  # an update's larger buffers: a convolution's output and gradient
+faults = []
+for _ in range(3):
+    block = libc.malloc(size)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    ctypes.memset(block, 1, size)  # touch every page, as a tensor's first write does
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    libc.free(block)
+print(json.dumps({"tuned": tuned, "faults": faults, "pages": size // resource.getpagesize()}))
+"""
+
 UPDATES = r"""
-import json, resource, sys
+import json, sys
 import torch
 from agent.allocator import keep_freed_memory
 sys.path.insert(0, sys.argv[2])
@@ -27,18 +50,13 @@ tuned = keep_freed_memory() if sys.argv[1] == "tuned" else False
 torch.manual_seed(0)
 torch.set_num_threads(1)
 update = synthetic_update()  # the batch's images as floats are 38 MB
-faults, losses = [], []
-for _ in range(8):
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    losses.append(update())
-    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-print(json.dumps({"tuned": tuned, "faults": faults, "losses": losses}))
+print(json.dumps({"tuned": tuned, "losses": [update() for _ in range(3)]}))
 """
 
 
-def _updates(mode: str) -> dict:
+def _run(script: str, mode: str) -> dict:
     out = subprocess.run(
-        [sys.executable, "-c", UPDATES, mode, str(SCRIPTS)],
+        [sys.executable, "-c", script, mode, str(SCRIPTS)],
         capture_output=True,
         text=True,
         check=True,
@@ -46,13 +64,27 @@ def _updates(mode: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the tuning is glibc's")
-def test_updates_reuse_their_memory_and_compute_the_same() -> None:
-    tuned, plain = _updates("tuned"), _updates("plain")
-    if not tuned["tuned"]:
-        pytest.skip("this libc has no mallopt (not glibc)")
-    # The tuned heap grows over the first few updates until it holds every buffer an update
-    # needs; plain glibc goes on faulting pages in (1,500-26,000 per update, measured here).
-    late_tuned, late_plain = sum(tuned["faults"][3:]), sum(plain["faults"][3:])
-    assert late_tuned < 0.25 * late_plain, (tuned["faults"], plain["faults"])
-    assert tuned["losses"] == plain["losses"]  # where the memory comes from changes no number
+@pytest.fixture(scope="module")
+def glibc() -> None:
+    if not sys.platform.startswith("linux") or not _run(BLOCK, "tuned")["tuned"]:
+        pytest.skip("the tuning is glibc's (this libc has no mallopt)")
+
+
+@pytest.mark.usefixtures("glibc")
+def test_a_freed_block_comes_back_with_its_pages_in() -> None:
+    tuned, plain = _run(BLOCK, "tuned"), _run(BLOCK, "plain")
+    pages = tuned["pages"]
+    # The first time, both fault every page in.
+    assert tuned["faults"][0] >= 0.9 * pages and plain["faults"][0] >= 0.9 * pages
+    # Taken again after a free: the tuned heap kept the block. Plain malloc unmapped it, and
+    # only then raised its own threshold to the block's size, so the block comes from fresh
+    # heap pages this time and is kept from the next free on.
+    assert max(tuned["faults"][1:]) < 0.05 * pages, tuned
+    assert plain["faults"][1] >= 0.9 * pages, plain
+
+
+@pytest.mark.usefixtures("glibc")
+def test_the_tuning_changes_no_number_of_an_update() -> None:
+    tuned, plain = _run(UPDATES, "tuned"), _run(UPDATES, "plain")
+    assert tuned["tuned"] and not plain["tuned"]
+    assert tuned["losses"] == plain["losses"]
