@@ -77,6 +77,7 @@ EVAL_FLAGS = (
     "lap_moves",
     "lap_confidence",
     "part_check",
+    "count_stays",
     "starts",
     "max_steps",
     "workers",
@@ -226,6 +227,7 @@ TRAIN_FLAGS = (
     "threads",
     "detector",
     "part_check",
+    "count_stays",
     "fixed_scene",
 )
 """The TrainConfig fields ``curiosity train`` takes as flags. A flag not given keeps the stored

@@ -25,9 +25,11 @@ AGENT = "agent"
 """Strategy name of the learned curiosity agent (needs ``checkpoint``)."""
 
 
-def tracker_config(part_check: bool) -> TrackerConfig:
-    """The trainee's tracker with its part check on (the default) or off."""
-    return TrackerConfig() if part_check else TrackerConfig(part_max_scale=math.inf)
+def tracker_config(part_check: bool, count_stays: bool) -> TrackerConfig:
+    """The trainee's tracker with its part check on (the default) or off, and stays using up
+    the track (the default) or not."""
+    part = {} if part_check else {"part_max_scale": math.inf}
+    return TrackerConfig(count_stays=count_stays, **part)
 
 
 @dataclass(frozen=True)
@@ -109,6 +111,9 @@ class EvalConfig:
     """The tracker's part check (``TrackerConfig.part_max_scale``): a tracked box well inside
     a much larger confident detection ends the track. Off: the trainee of the tables made
     before 2026-12-24."""
+    count_stays: bool = TrackerConfig.count_stays
+    """Whether a stay uses up the track, as ``TrackerConfig.count_stays`` (yes: every table so
+    far; no: the rule run X5 trains with)."""
     workers: int = 1
     """Processes running (strategy, episode) jobs; 1 runs everything in this process."""
     scenes: tuple[str, ...] = ()
@@ -160,7 +165,7 @@ class EvalConfig:
             budget=self.budget,
             max_steps=self.max_steps,
             detector=self.detector,
-            tracker=tracker_config(self.part_check),
+            tracker=tracker_config(self.part_check, self.count_stays),
         )
 
 
@@ -277,6 +282,9 @@ class TrainConfig:
     part_check: bool = True
     """The tracker's part check, as ``EvalConfig.part_check`` (runs stored before it existed
     resume without it, as they were trained)."""
+    count_stays: bool = TrackerConfig.count_stays
+    """Whether a stay uses up the track, as ``EvalConfig.count_stays`` (runs stored before the
+    choice existed resume with stays counted, as they were trained)."""
     fixed_scene: int | None = None
     """Scene seed to train on in every episode, rendered once with ``curriculum[0]`` obstacles
     (tests, debugging); None: a fresh scene each episode."""
@@ -373,7 +381,7 @@ class TrainConfig:
             w_p=self.w_p,
             return_cost=self.return_cost,
             detector=self.detector,
-            tracker=tracker_config(self.part_check),
+            tracker=tracker_config(self.part_check, self.count_stays),
         )
 
 

@@ -224,7 +224,11 @@ AGENT_ONLY: dict[str, Any] = {"lap_moves": 0, "lap_confidence": 0.0}
 """EvalConfig fields that change the learned agent alone, with the value of evaluations made
 before they existed (no lap guard): a merge takes them from the agent's part."""
 
-ADDED_SETTINGS: dict[str, Any] = {"props": [0, 0], "part_check": False}
+ADDED_SETTINGS: dict[str, Any] = {
+    "props": [0, 0],
+    "part_check": False,
+    "count_stays": True,
+}
 """EvalConfig fields added after evaluations were made, with the value those had (as
 ``results.json`` spells it): an evaluation made before one was added still merges."""
 

@@ -36,6 +36,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "asked_input": False,
     "return_cost": 0.0,
     "part_check": False,
+    "count_stays": True,
     "budgets": (),
     "guides": (),
     "guide_fraction": 0.0,

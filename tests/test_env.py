@@ -100,6 +100,28 @@ def test_confidence_and_track_age_follow_the_detector_and_the_track(env: OrbitEn
         assert obs["track_age"][0] == pytest.approx(expected)
 
 
+@pytest.mark.parametrize("count_stays", [True, False])
+def test_stays_use_up_the_track_only_when_counted(env: OrbitEnv, count_stays: bool) -> None:
+    # Counted (the default), a network that stays on its box for max_updates steps never
+    # carries it to another view: run X4 on the real ring. Not counted, the lap is still there.
+    config = replace(env.config, tracker=tracker_config(True, count_stays))
+    env = OrbitEnv(config, detector=env.detector)
+    start = find_start(env)
+    env.reset(seed=3, options={"scene_seed": 77, "start_view": start})
+    env.step(REQUEST)
+    limit = env.tracker.config.max_updates
+    for _ in range(limit):
+        obs, *_ = env.step(STAY)
+    if count_stays:
+        assert env.tracked is None and "max_updates" in env.tracker.failure
+        assert obs["track_age"][0] == 1.0
+        return
+    assert env.tracked is not None and obs["track_age"][0] == 0.0
+    obs, *_ = env.step(RIGHT)
+    if env.tracked is not None:  # the move may lose the subject; then the age is 1
+        assert obs["track_age"][0] == pytest.approx(1 / limit)
+
+
 @pytest.mark.parametrize("check", [True, False])
 def test_a_track_from_a_half_hidden_view_ends_where_the_detector_sees_the_whole_subject(
     env: OrbitEnv, check: bool
@@ -107,7 +129,7 @@ def test_a_track_from_a_half_hidden_view_ends_where_the_detector_sees_the_whole_
     # Scene 1007 (seed 1's episode whose P fell from 0.99 to 0.03): at view 11 only a 6 px
     # sliver of the subject shows, at view 10 all 20 px of it. Taught at view 10, the detector
     # sees it whole there; the operator's sliver, tracked back onto view 10, is a part of it.
-    env = OrbitEnv(replace(env.config, tracker=tracker_config(check)), detector=env.detector)
+    env = OrbitEnv(replace(env.config, tracker=tracker_config(check, True)), detector=env.detector)
     env.reset(seed=3, options={"scene_seed": 1007, "start_view": 10})
     for action in (REQUEST, REQUEST, REQUEST, LEFT, REQUEST):
         *_, info = env.step(action)

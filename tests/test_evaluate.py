@@ -280,7 +280,8 @@ def part(name: str, **config: object) -> dict:
 
 
 @pytest.mark.parametrize(
-    ("name", "then", "now"), [("props", [0, 0], [1, 3]), ("part_check", False, True)]
+    ("name", "then", "now"),
+    [("props", [0, 0], [1, 3]), ("part_check", False, True), ("count_stays", True, False)],
 )
 def test_an_evaluation_made_before_a_setting_existed_still_merges(
     name: str, then: object, now: object

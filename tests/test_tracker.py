@@ -345,6 +345,27 @@ def test_max_updates_ends_a_track(kind: str, ring: tuple[np.ndarray, np.ndarray]
     assert tracker.update(views[5]) is not None
 
 
+@pytest.mark.parametrize("count_stays", [False, True])
+def test_stays_use_up_a_track_only_when_counted(
+    count_stays: bool, ring: tuple[np.ndarray, np.ndarray]
+) -> None:
+    views, boxes = ring
+    tracker = Tracker(TrackerConfig(max_updates=3, count_stays=count_stays))
+    tracker.init(views[0], boxes[0])
+    # A hover: ten new frames of the operator's view. Every check runs on each of them.
+    for _ in range(10):
+        if tracker.update(views[0], moved=False) is None:
+            break
+    if count_stays:
+        assert tracker.failure and "max_updates" in tracker.failure
+        return
+    assert tracker.active and tracker.age == 0.0, tracker.failure
+    for k in range(1, 4):  # still a lap's worth (here 3) of moves to carry the box
+        assert tracker.update(views[k]) is not None, tracker.failure
+        assert tracker.age == pytest.approx(k / 3)
+    assert tracker.update(views[4]) is None
+
+
 def test_shape_check_ends_a_track_whose_box_changes_size(
     ring: tuple[np.ndarray, np.ndarray],
 ) -> None:

@@ -111,12 +111,22 @@ class TrackerConfig:
     """Smallest fraction of the box's area that must lie inside the image; below it the subject
     is leaving the view and the tracker would go on tracking the padded border."""
     max_updates: int = 30
-    """Updates since the operator's box after which the track ends: one lap of the orbit (a
-    fresh operator box then costs one question per 30 free labels). The other checks already
+    """Updates at a new view since the operator's box (every update, with ``count_stays``)
+    after which the track ends: one lap of the orbit (a fresh operator box then costs one
+    question per 30 free labels). The other checks already
     keep boxes after update 10 right (0-7% at IoU < 0.3, against 22% on renders and 75% in
     clutter for unchecked Nano), so the cap is a guard against drift they miss (the SITL case;
     stays update the tracker too) more than the main defence; a cap of 10 costs the ring
     two thirds of its free labels and improves no render share."""
+    count_stays: bool = True
+    """Whether an update on the view the track is already on (a stay, or the operator's own
+    view) counts towards ``max_updates``. On (the default, the rule of every shipped table): a
+    stay uses up the track like a move. Then an agent that stays on its box for a whole track
+    carries it nowhere: run X4 on the real ring stayed 30 times and lost the track, where
+    hist0.2 carried the same box 30 views round
+    (docs/experiments/2026-12-24-stays-and-long-tracks.md). Off (run X5 trains with it): the
+    cap is views moved since the operator's box, one lap however long the drone hovers, and
+    every check still runs on every update."""
     appearance: str = "hist"
     """Appearance check (see :data:`trainee.track_checks.APPEARANCES`): ``hist``, a
     hue-saturation histogram, keeps tracks longest at a given share of good boxes; ``patch``
@@ -311,8 +321,9 @@ class Tracker:
 
     @property
     def age(self) -> float:
-        """Updates since the operator's box as a share of ``max_updates``, so 1 at the last
-        update the checks allow; 1 where no track is held. How close the track is to ending."""
+        """Updates counted since the operator's box (see :attr:`TrackerConfig.count_stays`) as
+        a share of ``max_updates``, so 1 at the last update the checks allow; 1 where no track
+        is held. How close the track is to ending."""
         if not self.active:
             return 1.0
         return min(1.0, self._updates / self.config.max_updates)
@@ -364,10 +375,12 @@ class Tracker:
         self._look0 = track_checks.describe(view, valid, self.config.appearance)
         self._updates = 0
 
-    def update(self, view: np.ndarray) -> Box | None:
+    def update(self, view: np.ndarray, moved: bool = True) -> Box | None:
         """Follow the box into ``view``: the new box clipped to the image, or None on failure.
 
-        ``view`` must have the shape of the view given to :meth:`init`.
+        ``view`` must have the shape of the view given to :meth:`init`; ``moved``: whether it
+        is a new view, not a new frame of the one the track is on (see
+        :attr:`TrackerConfig.count_stays`).
         """
         if self._backend is None or self._box is None or self._box0 is None:
             return None
@@ -377,7 +390,7 @@ class Tracker:
                 f"view is {w}x{h} but the track began on {self._shape[1]}x{self._shape[0]}"
             )
         cfg = self.config
-        self._updates += 1
+        self._updates += moved or cfg.count_stays
         if self._updates > cfg.max_updates:
             return self._fail(f"max_updates ({cfg.max_updates}) since the operator's box")
         ok, rect = self._backend.update(self._prepare(view))
