@@ -10,11 +10,11 @@ Each step the policy chooses one of four actions on the orbit:
 
 After every action the tracker is updated on the (new) current view; when it fails the tracked
 box is gone. With ``TrackerConfig.count_stays`` off, only an update at a new view uses up the
-track: a stay trains on the box without spending the lap it may still be carried. Before the policy
-sees the state, the track is vetted against the detector's detections on that view
+track: a stay trains on the box without spending the lap it may still be carried. Before the
+policy sees the state, the track is vetted against the detector's detections on that view
 (:meth:`StepRules.vet`): a tracked box well inside a much larger confident detection is a part
-of the subject and ends the track. A stay with nothing tracked
-trains nothing and costs no time: it does not count towards the time budget.
+of the subject and ends the track. A stay with nothing tracked trains nothing and costs no
+time: it does not count towards the time budget.
 
 :class:`StepRules` holds the trainee (detector and tracker) and where the episode stands. A
 driver calls :meth:`StepRules.plan` with the action, does what the plan says with its own means
@@ -147,7 +147,7 @@ class StepRules:
         driver has them already), and the clock advances unless the step was a stay that
         trained nothing."""
         self.view = plan.next_view
-        box = self.tracker.update(image, moved=plan.next_view != plan.view)
+        box = self.tracker.update(image, moved=plan.moves)
         self.tracked = None if box is None else np.asarray(box, dtype=np.float64)
         if current is not None:
             self.vet(current)

@@ -113,11 +113,11 @@ class TrackerConfig:
     max_updates: int = 30
     """Updates at a new view since the operator's box (every update, with ``count_stays``)
     after which the track ends: one lap of the orbit (a fresh operator box then costs one
-    question per 30 free labels). The other checks already
-    keep boxes after update 10 right (0-7% at IoU < 0.3, against 22% on renders and 75% in
-    clutter for unchecked Nano), so the cap is a guard against drift they miss (the SITL case;
-    stays update the tracker too) more than the main defence; a cap of 10 costs the ring
-    two thirds of its free labels and improves no render share."""
+    question per 30 free labels). The other checks already keep boxes after update 10 right
+    (0-7% at IoU < 0.3, against 22% on renders and 75% in clutter for unchecked Nano), so the
+    cap is a guard against drift they miss (the SITL case; stays update the tracker too) more
+    than the main defence; a cap of 10 costs the ring two thirds of its free labels and
+    improves no render share."""
     count_stays: bool = True
     """Whether an update on the view the track is already on (a stay, or the operator's own
     view) counts towards ``max_updates``. On (the default, the rule of every shipped table): a
@@ -390,7 +390,8 @@ class Tracker:
                 f"view is {w}x{h} but the track began on {self._shape[1]}x{self._shape[0]}"
             )
         cfg = self.config
-        self._updates += moved or cfg.count_stays
+        if moved or cfg.count_stays:
+            self._updates += 1
         if self._updates > cfg.max_updates:
             return self._fail(f"max_updates ({cfg.max_updates}) since the operator's box")
         ok, rect = self._backend.update(self._prepare(view))
