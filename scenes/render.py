@@ -12,11 +12,13 @@ import contextlib
 import ctypes
 import logging
 import os
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
 from scenes.meshes import MESHES, data_path
-from scenes.style import Look, Texture, develop, texture_file
+from scenes.style import Look, Texture, develop, texture_png
 from scenes.world import NATURAL, Part, Scene, SceneObject
 
 
@@ -166,12 +168,17 @@ class Renderer:
                 continue
             if look.objects[index] is not None:
                 textured.append((uid, len(obj.parts) - 1, look.objects[index]))
-        for uid, links, texture in textured:
-            tid = pb.loadTexture(texture_file(texture), physicsClientId=cid)
-            for link in range(-1, links):
-                pb.changeVisualShape(
-                    uid, link, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1], physicsClientId=cid
-                )
+        # pybullet reads a texture from a file when it is loaded; the files live only as long
+        # as that, so no process leaves textures on disk.
+        with tempfile.TemporaryDirectory(prefix="curiosity-textures-") as tmp:
+            for number, (uid, links, texture) in enumerate(textured):
+                path = Path(tmp) / f"{number}.png"
+                path.write_bytes(texture_png(texture))
+                tid = pb.loadTexture(str(path), physicsClientId=cid)
+                for link in range(-1, links):
+                    pb.changeVisualShape(
+                        uid, link, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1], physicsClientId=cid
+                    )
         self.light_direction = scene.light_direction
         # The subject-only renderer counts pixels for the visible fraction: no look needed.
         self.look = None if subject_only else look

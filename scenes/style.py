@@ -22,13 +22,9 @@ every time.
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
 import functools
-import hashlib
 import math
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -218,22 +214,18 @@ def _photo_tile(path: str, size: int, rng: np.random.Generator) -> np.ndarray:
     return cv2.resize(photo[y0 : y0 + side, x0 : x0 + side], (size, size), cv2.INTER_AREA)
 
 
-def texture_file(texture: Texture) -> str:
-    """A PNG of ``texture`` for pybullet's ``loadTexture``, written once per process."""
-    key = hashlib.sha1(repr(texture).encode()).hexdigest()[:16]
-    path = _texture_dir() / f"{key}.png"
-    if not path.exists():
-        pixels = cv2.cvtColor(texture_pixels(texture), cv2.COLOR_RGB2BGR)
-        cv2.imwrite(str(path), pixels)
-    return str(path)
+@functools.lru_cache(maxsize=32)
+def texture_png(texture: Texture) -> bytes:
+    """``texture`` encoded as PNG, for pybullet's ``loadTexture``, which reads only files.
 
-
-@functools.cache
-def _texture_dir() -> Path:
-    """A temporary directory for this process's texture PNGs, removed when it exits."""
-    path = Path(tempfile.mkdtemp(prefix="curiosity-textures-"))
-    atexit.register(shutil.rmtree, path, ignore_errors=True)
-    return path
+    Kept in memory, not in a directory of files: a process that is killed (a Ray actor, a
+    pool worker, which skip ``atexit``) would leave such a directory behind, and training
+    draws new textures every episode, so the directories grew to hundreds of MB each."""
+    pixels = cv2.cvtColor(texture_pixels(texture), cv2.COLOR_RGB2BGR)
+    ok, png = cv2.imencode(".png", pixels)
+    if not ok:
+        raise ValueError(f"texture {texture.kind} cannot be encoded as PNG")
+    return png.tobytes()
 
 
 def develop(

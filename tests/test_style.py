@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import sys
 
@@ -118,3 +119,25 @@ def test_a_mixed_world_is_the_flat_or_the_varied_scene_of_each_seed() -> None:
     assert 0 < sum(picked) < len(picked)
     with pytest.raises(ValueError, match="texture_dir"):
         SceneConfig(style="flat", texture_dir=str(COCO))
+
+
+def test_a_killed_renderer_leaves_no_textures_on_disk(tmp_path) -> None:
+    """Ray actors and pool workers end without ``atexit``: textures must not outlive loading
+    (they once filled the disk, a directory of hundreds of MB per killed process)."""
+    code = (
+        "import os\n"
+        "from scenes.scene import render_space\n"
+        "from scenes.world import SceneConfig\n"
+        "space = render_space(SceneConfig(style='varied'), 3)\n"
+        "assert space.views.std() > 1.0\n"
+        "os._exit(0)\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**os.environ, "TMPDIR": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr
+    assert list(tmp_path.iterdir()) == []
