@@ -91,14 +91,32 @@ def wait_pending(page: Any, n: int, timeout_s: float = 20.0) -> None:
     )
 
 
+def settled_box(page: Any, selector: str, tries: int = 50) -> dict[str, float]:
+    """The element's bounding box once it stays put over two animation frames: a layout still
+    settling (a large frame just drawn beside it) would move it under the mouse (seen on CI)."""
+    before = page.locator(selector).bounding_box()
+    for _ in range(tries):
+        page.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+        after = page.locator(selector).bounding_box()
+        if after == before:
+            return after
+        before = after
+    raise AssertionError(f"{selector} kept moving: {before}")
+
+
 def drag(page: Any, start: tuple[float, float], end: tuple[float, float]) -> list[float]:
-    """Drag on the request canvas between fractions of its shown size; the box in image px."""
-    bb = page.locator("#request-canvas").bounding_box()
+    """Drag on the request canvas between fractions of its shown size; the box in image px.
+    A drag during which the canvas moved is dragged again (the console maps each pointer
+    event through the canvas's place at that event, so the box would not be the one meant)."""
     width, height = page.evaluate("[current.request.width, current.request.height]")
-    page.mouse.move(bb["x"] + start[0] * bb["width"], bb["y"] + start[1] * bb["height"])
-    page.mouse.down()
-    page.mouse.move(bb["x"] + end[0] * bb["width"], bb["y"] + end[1] * bb["height"], steps=6)
-    page.mouse.up()
+    for _ in range(3):
+        bb = settled_box(page, "#request-canvas")
+        page.mouse.move(bb["x"] + start[0] * bb["width"], bb["y"] + start[1] * bb["height"])
+        page.mouse.down()
+        page.mouse.move(bb["x"] + end[0] * bb["width"], bb["y"] + end[1] * bb["height"], steps=6)
+        page.mouse.up()
+        if page.locator("#request-canvas").bounding_box() == bb:
+            break
     return [start[0] * width, start[1] * height, end[0] * width, end[1] * height]
 
 
