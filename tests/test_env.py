@@ -1,6 +1,9 @@
 """The curiosity environment: Algorithm 1's semantics, the time budget, the reward."""
 
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -12,8 +15,10 @@ from agent.env import ENV_ID, OrbitEnv, reward
 from agent.observation import coverage, draw_state
 from agent.steps import LEFT, REQUEST, RIGHT, STAY
 from orbit.geometry import OrbitConfig
+from tests.support.processes import SHARED
 from trainee.detector import Detections
 from trainee.fast import CenterNetDetector
+from trainee.tracker import TrackerConfig
 
 
 class RecordingDetector(CenterNetDetector):
@@ -140,6 +145,40 @@ def test_a_track_from_a_half_hidden_view_ends_where_the_detector_sees_the_whole_
     assert info["view"] == 10 and env.detections[10].scores[0] >= 0.5
     assert (info["tracked_box"] is None) == check and (env.tracked is None) == check
     assert ("a part of the subject" in str(env.tracker.failure)) == check
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("part_offset", [0.1, 0.0])
+def test_a_correct_track_on_the_real_ring_survives_the_detector_s_inflated_boxes(
+    tmp_path: Path, part_offset: float
+) -> None:
+    # The real ring padded to drone scale, start 6, 20 stays that do not use up the track. The
+    # detector then sees the dinosaur confidently on the views ahead, with boxes 1.7x the
+    # tracked one but centred on it: the whole subject, not a part. Firing on any offset (0.0,
+    # the check before part_offset) ended the correct track three views on.
+    ring = SHARED / "data" / "rings" / "dino_ring"
+    if not ring.is_dir():
+        pytest.skip(f"the real photo ring is not on this machine ({ring})")
+    from orbit.coco import read_space
+    from orbit.space import square_resized
+
+    pad = SHARED / "tools" / "pad_scene.py"
+    subprocess.run([sys.executable, str(pad), str(ring), str(tmp_path / "ring"), "3"], check=True)
+    space = square_resized(read_space(tmp_path / "ring"), 128)
+    tracker = TrackerConfig(count_stays=False, part_offset=part_offset)
+    env = OrbitEnv(EnvConfig(budget=240, max_steps=400, tracker=tracker))
+    env.reset(seed=0, options={"space": space, "start_view": 6})
+    env.step(REQUEST)
+    for _ in range(20):
+        env.step(STAY)
+    held = 0
+    while held < 12 and env.tracked is not None:
+        env.step(RIGHT)
+        held += env.tracked is not None
+    if part_offset > 0:
+        assert held == 12, env.tracker.failure
+    else:
+        assert held < 12 and "a part of the subject" in str(env.tracker.failure)
 
 
 def test_coverage_follows_the_views_trained_with_a_box(env: OrbitEnv) -> None:

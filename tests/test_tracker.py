@@ -229,6 +229,7 @@ def test_rejects_bad_views() -> None:
         {"part_min_score": 1.5},
         {"part_cover": 0.0},
         {"part_max_scale": 0.5},
+        {"part_offset": 0.5},
     ],
 )
 def test_config_validation(config: dict[str, object]) -> None:
@@ -436,3 +437,30 @@ def test_vet_ends_a_track_on_a_part_of_a_detected_subject(
         tracker.init(views[0], part)
         assert tracker.update(views[1]) is not None
         assert tracker.vet(seen.boxes, scores) is None and tracker.active
+
+
+def test_vet_keeps_a_track_whose_detection_is_only_inflated_round_it(
+    ring: tuple[np.ndarray, np.ndarray],
+) -> None:
+    # After many stays on one view the detector grows confident while its boxes keep the size
+    # prior's inflation (on the drone-scale ring 1.5-1.7x the operator's box, centred on it).
+    # That is the whole subject, not a part: the track goes on, unless part_offset is 0.
+    views, boxes = ring
+    tracker = Tracker()
+    tracker.init(views[0], boxes[0])
+    held = tracker.update(views[1])
+    assert held is not None, tracker.failure
+    centre, half = (held[:2] + held[2:]) / 2, (held[2:] - held[:2]) / 2
+    inflated = np.concatenate([centre - 1.7 * half, centre + 1.7 * half])[None]
+    shifted = inflated + np.array([1, 0, 1, 0]) * 0.6 * half[0]  # 0.18 of its width off
+    score = np.array([0.9])
+    assert tracker.vet(inflated, score) is None and tracker.active
+    for config, detection in (
+        (TrackerConfig(), shifted),
+        (TrackerConfig(part_offset=0.0), inflated),
+    ):
+        tracker = Tracker(config)
+        tracker.init(views[0], boxes[0])
+        assert tracker.update(views[1]) is not None
+        reason = tracker.vet(detection, score)
+        assert reason is not None and "a part of the subject" in reason and not tracker.active

@@ -106,12 +106,21 @@ def shape_change(
 
 
 def part_of_detection(
-    box: Box, boxes: np.ndarray, scores: np.ndarray, min_score: float, cover: float, scale: float
+    box: Box,
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    min_score: float,
+    cover: float,
+    scale: float,
+    offset: float = 0.0,
 ) -> str | None:
     """Why ``box`` looks like a part of a detected subject (None: it does not).
 
     It does when a detection scoring at least ``min_score`` covers at least ``cover`` of its
-    area and is more than ``scale`` times its scale.
+    area, is more than ``scale`` times its scale, and has its centre at least ``offset`` of
+    its own width or height (the larger share) away from the box's centre. The offset tells a
+    part, which lies to one side of the whole, from a detection that is only loose round the
+    same subject and centred on it.
     """
     if not math.isfinite(scale) or len(scores) == 0:
         return None
@@ -123,11 +132,23 @@ def part_of_detection(
     area = max(float(areas(box)[0]), 1e-9)
     covered = intersection_matrix(box, boxes)[0] / area
     grown = np.sqrt(areas(boxes) / area)
-    hit = (covered >= cover) & (grown > scale)
+    off = off_centre(box, boxes)
+    hit = (covered >= cover) & (grown > scale) & (off >= offset)
     if not hit.any():
         return None
     i = int(np.flatnonzero(hit)[0])
     return (
-        f"box is {covered[i]:.0%} inside a detection {grown[i]:.1f}x its scale "
-        f"(a part of the subject; limit {scale})"
+        f"box is {covered[i]:.0%} inside a detection {grown[i]:.1f}x its scale, "
+        f"{off[i]:.2f} of its size off its centre (a part of the subject; limits {scale}, "
+        f"{offset})"
     )
+
+
+def off_centre(box: Box, boxes: np.ndarray) -> np.ndarray:
+    """How far ``box``'s centre lies from each of ``boxes``' (K, 4) centres, as a share of that
+    box's width or height, whichever share is larger: (K,)."""
+    box = np.asarray(box, dtype=np.float64).reshape(4)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    size = np.maximum(boxes[:, 2:] - boxes[:, :2], 1e-9)
+    gap = np.abs((box[:2] + box[2:]) - (boxes[:, :2] + boxes[:, 2:])) / 2.0
+    return (gap / size).max(axis=1)

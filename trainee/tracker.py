@@ -158,6 +158,14 @@ class TrackerConfig:
     """:meth:`Tracker.vet`: the share of the tracked box's area a detection must cover. Not 1:
     a detector's box is loose at the subject's edges, where a visible part often lies (on the
     real ring the base model's box leaves out a third of the dinosaur's upper left quarter)."""
+    part_offset: float = 0.1
+    """:meth:`Tracker.vet`: the detection's centre must also lie at least this share of its
+    width or height (the larger) from the tracked box's centre. A part lies to one side of the
+    whole (the occluded cases measured: 0.13-0.31); a detection that is only inflated round the
+    same subject is centred on it (the base model's size prior, after 20 stays on the real
+    ring at drone scale: 1.5-1.7x the operator's box, 0.04-0.05 off centre). Without it the
+    check ended correct tracks there, and one box with 20-99 stays first ended at 0.91-0.93
+    against 0.97-0.99 with it. 0 fires on any offset, as before this field."""
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -190,6 +198,8 @@ class TrackerConfig:
             raise ValueError("need part_min_score in [0, 1] and part_cover in (0, 1]")
         if not self.part_max_scale >= 1.0:
             raise ValueError(f"part_max_scale must be >= 1, got {self.part_max_scale}")
+        if not 0.0 <= self.part_offset < 0.5:
+            raise ValueError(f"part_offset must be in [0, 0.5), got {self.part_offset}")
 
 
 class _Backend(Protocol):
@@ -417,7 +427,13 @@ class Tracker:
             return None
         cfg = self.config
         reason = track_checks.part_of_detection(
-            self.box, boxes, scores, cfg.part_min_score, cfg.part_cover, cfg.part_max_scale
+            self.box,
+            boxes,
+            scores,
+            cfg.part_min_score,
+            cfg.part_cover,
+            cfg.part_max_scale,
+            cfg.part_offset,
         )
         if reason is not None:
             self._fail(reason)
