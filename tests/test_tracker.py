@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from trainee.boxes import BoxError, iou
+from trainee.track_checks import off_centre
 from trainee.tracker import KINDS, Tracker, TrackerConfig
 
 SIZE = 128
@@ -437,6 +438,14 @@ def test_vet_ends_a_track_on_a_part_of_a_detected_subject(
         tracker.init(views[0], part)
         assert tracker.update(views[1]) is not None
         assert tracker.vet(seen.boxes, scores) is None and tracker.active
+
+
+def test_off_centre_is_the_larger_share_of_the_detection_s_size() -> None:
+    detections = np.array([[0.0, 0.0, 40.0, 20.0], [10.0, 0.0, 50.0, 20.0]])
+    centred, left_half, top_half = [10, 5, 30, 15], [0, 0, 20, 20], [10, 0, 30, 10]
+    np.testing.assert_allclose(off_centre(np.array(centred), detections), [0.0, 0.25])
+    np.testing.assert_allclose(off_centre(np.array(left_half), detections), [0.25, 0.5])
+    np.testing.assert_allclose(off_centre(np.array(top_half), detections), [0.25, 0.25])
 
 
 def test_vet_keeps_a_track_whose_detection_is_only_inflated_round_it(
