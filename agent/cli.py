@@ -77,6 +77,7 @@ EVAL_FLAGS = (
     "lap_moves",
     "lap_confidence",
     "part_check",
+    "part_offset",
     "count_stays",
     "starts",
     "max_steps",
@@ -227,6 +228,7 @@ TRAIN_FLAGS = (
     "threads",
     "detector",
     "part_check",
+    "part_offset",
     "count_stays",
     "fixed_scene",
 )

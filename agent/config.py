@@ -25,11 +25,13 @@ AGENT = "agent"
 """Strategy name of the learned curiosity agent (needs ``checkpoint``)."""
 
 
-def tracker_config(part_check: bool, count_stays: bool) -> TrackerConfig:
+def tracker_config(
+    part_check: bool, count_stays: bool, part_offset: float = TrackerConfig.part_offset
+) -> TrackerConfig:
     """The trainee's tracker with its part check on (the default) or off, and stays using up
-    the track (the default) or not."""
+    the track (the default) or not. ValueError naming ``part_offset`` if it is out of range."""
     part = {} if part_check else {"part_max_scale": math.inf}
-    return TrackerConfig(count_stays=count_stays, **part)
+    return TrackerConfig(count_stays=count_stays, part_offset=part_offset, **part)
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,10 @@ class EvalConfig:
     """The tracker's part check (``TrackerConfig.part_max_scale``): a tracked box well inside
     a much larger confident detection ends the track. Off: the trainee of the tables made
     before 2026-12-24."""
+    part_offset: float = TrackerConfig.part_offset
+    """The part check's offset, as ``TrackerConfig.part_offset``: the detection's centre must
+    lie at least this share of its size off the tracked box's, so that a box only inflated
+    round the subject does not end the track. 0: evaluations made before 2026-12-25."""
     count_stays: bool = TrackerConfig.count_stays
     """Whether a stay uses up the track, as ``TrackerConfig.count_stays`` (yes: every table so
     far; no: the rule run X5 trains with)."""
@@ -130,6 +136,7 @@ class EvalConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         self.lap_guard()  # ValueError naming lap_moves or lap_confidence
+        self.tracker_config()  # ValueError naming part_offset
         if not self.strategies:
             raise ValueError("strategies must not be empty")
         if len(set(self.strategies)) != len(self.strategies):
@@ -145,6 +152,10 @@ class EvalConfig:
         if self.max_steps < self.budget:
             raise ValueError(f"max_steps ({self.max_steps}) must be >= budget ({self.budget})")
         object.__setattr__(self, "props", tuple(int(v) for v in self.props))
+
+    def tracker_config(self) -> TrackerConfig:
+        """The trainee's tracker under these settings."""
+        return tracker_config(self.part_check, self.count_stays, self.part_offset)
 
     def lap_guard(self) -> LapGuard:
         """The learned agent's lap guard."""
@@ -165,7 +176,7 @@ class EvalConfig:
             budget=self.budget,
             max_steps=self.max_steps,
             detector=self.detector,
-            tracker=tracker_config(self.part_check, self.count_stays),
+            tracker=self.tracker_config(),
         )
 
 
@@ -282,6 +293,9 @@ class TrainConfig:
     part_check: bool = True
     """The tracker's part check, as ``EvalConfig.part_check`` (runs stored before it existed
     resume without it, as they were trained)."""
+    part_offset: float = TrackerConfig.part_offset
+    """The part check's offset, as ``EvalConfig.part_offset`` (runs stored before it existed
+    resume with 0, as they were trained)."""
     count_stays: bool = TrackerConfig.count_stays
     """Whether a stay uses up the track, as ``EvalConfig.count_stays`` (runs stored before the
     choice existed resume with stays counted, as they were trained)."""
@@ -368,6 +382,7 @@ class TrainConfig:
         object.__setattr__(self, "decoys", tuple(int(v) for v in self.decoys))
         object.__setattr__(self, "eval_n_obs", tuple(int(v) for v in self.eval_n_obs))
         object.__setattr__(self, "props", tuple(int(v) for v in self.props))
+        tracker_config(self.part_check, self.count_stays, self.part_offset)  # names part_offset
 
     def scene_look(self) -> dict[str, Any]:
         """The SceneConfig fields every training and evaluation scene of the run shares."""
@@ -381,7 +396,7 @@ class TrainConfig:
             w_p=self.w_p,
             return_cost=self.return_cost,
             detector=self.detector,
-            tracker=tracker_config(self.part_check, self.count_stays),
+            tracker=tracker_config(self.part_check, self.count_stays, self.part_offset),
         )
 
 

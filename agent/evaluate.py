@@ -227,6 +227,7 @@ before they existed (no lap guard): a merge takes them from the agent's part."""
 ADDED_SETTINGS: dict[str, Any] = {
     "props": [0, 0],
     "part_check": False,
+    "part_offset": 0.0,
     "count_stays": True,
 }
 """EvalConfig fields added after evaluations were made, with the value those had (as

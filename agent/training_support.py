@@ -36,6 +36,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "asked_input": False,
     "return_cost": 0.0,
     "part_check": False,
+    "part_offset": 0.0,
     "count_stays": True,
     "budgets": (),
     "guides": (),

@@ -538,6 +538,7 @@ def test_a_run_from_before_added_fields_resumes_as_it_was(tmp_path: Path) -> Non
     assert resumed["counters"]["episode"] == 2
     assert {k: resumed["config"][k] for k in old} == old
     assert tuple(resumed["config"]["decoys"]) == (0, 0)
+    assert resumed["config"]["part_offset"] == 0.0  # the part check as it was then
     with pytest.raises(CheckpointError, match="stored_state"):
         train(tiny_config(episodes=2), tmp_path, resume=True, progress=False)
 

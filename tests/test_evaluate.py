@@ -179,6 +179,7 @@ def test_workers_give_the_same_results() -> None:
         (["--strategies", "orbit,orbit"], "--strategies: strategies repeat"),
         (["--scenes", "/nonexistent/scene"], "--scenes: /nonexistent/scene/annotations.json"),
         (["--detector", "yolo"], "--detector"),
+        (["--part-offset", "0.6"], "--part-offset: part_offset must be in [0, 0.5)"),
     ],
 )
 def test_bad_input_exits_2_naming_the_argument(
@@ -281,7 +282,12 @@ def part(name: str, **config: object) -> dict:
 
 @pytest.mark.parametrize(
     ("name", "then", "now"),
-    [("props", [0, 0], [1, 3]), ("part_check", False, True), ("count_stays", True, False)],
+    [
+        ("props", [0, 0], [1, 3]),
+        ("part_check", False, True),
+        ("part_offset", 0.0, 0.1),
+        ("count_stays", True, False),
+    ],
 )
 def test_an_evaluation_made_before_a_setting_existed_still_merges(
     name: str, then: object, now: object
