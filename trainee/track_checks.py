@@ -112,7 +112,7 @@ def part_of_detection(
     min_score: float,
     cover: float,
     scale: float,
-    offset: float = 0.0,
+    offset: float,
 ) -> str | None:
     """Why ``box`` looks like a part of a detected subject (None: it does not).
 

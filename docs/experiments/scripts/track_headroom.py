@@ -21,17 +21,8 @@ import numpy as np
 from agent.config import EvalConfig
 from agent.env import OrbitEnv
 from agent.evaluate import check_scenes, plan_episodes
+from trainee.boxes import iou
 from trainee.tracker import Tracker, TrackerConfig
-
-
-def iou(a: np.ndarray | None, b: np.ndarray | None) -> float:
-    if a is None or b is None:
-        return 0.0
-    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
-    x1, y1 = min(a[2], b[2]), min(a[3], b[3])
-    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def variants(base: TrackerConfig) -> dict[str, TrackerConfig]:
@@ -62,7 +53,7 @@ def sweep(tracker: Tracker, views: np.ndarray, truth: list, start: int) -> tuple
         box = tracker.update(views[view])
         if box is None:
             break
-        if iou(box, truth[view]) > 0.5:
+        if truth[view] is not None and iou(box, truth[view]) > 0.5:
             good += 1
         else:
             bad += 1
